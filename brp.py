@@ -1,0 +1,141 @@
+"""Behavior-Regularized Perturbation (BRP), section 4.2 of Chen & He, CoRL 2022.
+
+sensitivity  eq. 5   how strongly each parameter moves the actions, from exact per-sample gradients
+divergence   eq. 7   behaviour distance between two policies on a batch of states
+perturb      Algorithm 1, lines 4-13   one offspring at a target divergence, via eq. 6
+brp          Algorithm 1               lambda offspring of a center policy
+
+Works on any `nn.Module` that is an MLP of `nn.Linear` layers and elementwise activations
+(each sample's output depends on that sample alone).
+"""
+import copy
+import math
+
+import torch
+from torch import nn
+from torch.nn.utils import parameters_to_vector, vector_to_parameters
+
+
+def sensitivity(actor: nn.Module, states: torch.Tensor) -> torch.Tensor:
+    """Eq. 5: sens = sqrt(sum_k (sum_i |d pi(s_i)_k / d theta|)^2), one value per parameter.
+
+    Flat, in the order of `parameters_to_vector(actor.parameters())`. Exact per-sample gradients
+    without a [batch x parameters] tensor: for a linear layer z = x W^T + b the per-sample gradient
+    of W is the outer product g_i x_i^T of the gradient at z and the layer input, so
+    sum_i |g_i x_i^T| = |G|^T |X|, one matrix product; for b it is sum_i |g_i|.
+    """
+    layers = [m for m in actor.modules() if isinstance(m, nn.Linear)]
+    covered = {id(p) for m in layers for p in m.parameters()}
+    if any(id(p) not in covered for p in actor.parameters()):
+        raise ValueError("sensitivity() needs an MLP whose parameters all belong to nn.Linear layers")
+    inputs, outputs = [], []
+
+    def record(module, args, out):
+        inputs.append(args[0].detach())
+        outputs.append(out)
+
+    hooks = [m.register_forward_hook(record) for m in layers]
+    try:
+        with torch.enable_grad():
+            actions = actor(states)
+    finally:
+        for h in hooks:
+            h.remove()
+    if len(outputs) != len(layers):
+        raise ValueError("sensitivity() needs each nn.Linear layer to be applied exactly once")
+
+    abs_inputs = [x.abs() for x in inputs]
+    sq_sum = {id(p): torch.zeros_like(p) for p in actor.parameters()}
+    for k in range(actions.shape[-1]):
+        # Samples are independent, so the gradient of the batch sum at z_i is sample i's own.
+        grads = torch.autograd.grad(actions[:, k].sum(), outputs, retain_graph=True)
+        for layer, g, x in zip(layers, grads, abs_inputs):
+            g = g.abs()
+            sq_sum[id(layer.weight)] += (g.T @ x) ** 2
+            if layer.bias is not None:
+                sq_sum[id(layer.bias)] += g.sum(0) ** 2
+    return torch.cat([sq_sum[id(p)].sqrt().flatten() for p in actor.parameters()])
+
+
+def divergence(actions_a: torch.Tensor, actions_b: torch.Tensor) -> torch.Tensor:
+    """Eq. 7: the root of the mean, over states and action dimensions, of the squared difference.
+
+    Written as a norm because its gradient at zero distance is 0, where sqrt's is NaN.
+    """
+    return torch.linalg.vector_norm(actions_a - actions_b) / math.sqrt(actions_a.numel())
+
+
+def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.Tensor = None, *,
+            eps: float = 5e-3, generator: torch.Generator = None, max_evals: int = 200) -> nn.Module:
+    """Algorithm 1, lines 4-13: one offspring theta + r * z / Sens (eq. 6) with |d - target| <= eps.
+
+    delta = r * z, z ~ N(0, I) drawn once; only the scale r is searched. The authors' fixed-ratio
+    search (r *= 1/beta or beta) can jump over the band, so we bracket the target between two
+    scales and bisect: d(r) is continuous with d(0) = 0, so the bracket always holds a solution.
+    Parameters with zero sensitivity do not move the actions on `states`; they stay unperturbed
+    rather than take an infinite step. Raises RuntimeError after `max_evals` forward passes.
+    """
+    if target < 0 or eps <= 0:
+        raise ValueError(f"perturb needs target >= 0 and eps > 0, got target={target}, eps={eps}")
+    child = copy.deepcopy(actor)
+    if target <= eps:
+        return child  # d(0) = 0 is already within the band
+    if sens is None:
+        sens = sensitivity(actor, states)
+    theta = parameters_to_vector(actor.parameters()).detach()
+    z = torch.randn(theta.shape, generator=generator, dtype=theta.dtype)
+    direction = torch.where(sens > 0, z / sens, torch.zeros_like(z))
+    with torch.no_grad():
+        center_actions = actor(states)
+
+    def d(r):
+        with torch.no_grad():
+            vector_to_parameters(theta + r * direction, child.parameters())
+            return divergence(child(states), center_actions).item()
+
+    # Bracket: lo with d < target, hi with d > target. d is about linear in small r, so the
+    # first guess is rescaled once before doubling or halving.
+    r, evals = 1.0, 1
+    dr = d(r)
+    if 0 < dr:
+        r = r * target / dr
+        dr, evals = d(r), evals + 1
+    lo = hi = None
+    while abs(dr - target) > eps:
+        if dr < target:
+            lo = r
+        else:
+            hi = r
+        if lo is not None and hi is not None:
+            r = 0.5 * (lo + hi)
+        elif lo is not None:
+            r = 2.0 * r
+        else:
+            r = 0.5 * r
+        if evals >= max_evals or r > 1e10:
+            raise RuntimeError(f"BRP could not reach divergence {target:.4g} +- {eps:.1g} "
+                               f"(got {dr:.4g} after {evals} forward passes); lower the max delta")
+        dr, evals = d(r), evals + 1
+    return child
+
+
+def stratified_targets(n: int, max_delta: float, generator: torch.Generator = None,
+                       floor: float = 0.01) -> list:
+    """n targets ~ U[0, max_delta], one per equal bin, shuffled, as in the authors' code.
+
+    The authors clip targets below at 0.01 (never above max_delta here); max_delta = 0 gives zeros.
+    """
+    bins = (torch.arange(n, dtype=torch.float64) + torch.rand(n, generator=generator, dtype=torch.float64)) / n
+    targets = (bins * max_delta).clamp(min=min(floor, max_delta))
+    return targets[torch.randperm(n, generator=generator)].tolist()
+
+
+def brp(center: nn.Module, states: torch.Tensor, n: int, max_delta: float, *,
+        eps: float = 5e-3, generator: torch.Generator = None) -> tuple:
+    """Algorithm 1: n offspring of `center` and their target divergences in [0, max_delta]."""
+    if max_delta < 0:
+        raise ValueError(f"max_delta must be >= 0, got {max_delta}")
+    targets = stratified_targets(n, max_delta, generator)
+    sens = sensitivity(center, states) if max_delta > 0 else None  # line 2, once for all offspring
+    offspring = [perturb(center, states, t, sens, eps=eps, generator=generator) for t in targets]
+    return offspring, targets

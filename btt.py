@@ -1,0 +1,25 @@
+"""Behavior-Targeted Training (BTT), section 4.3: eq. 8.
+
+An offspring is trained with the TD3 actor loss plus a Gaussian "potential well" that holds its
+divergence to the center (eq. 7) near a sampled target.
+"""
+import math
+
+import torch
+
+from brp import divergence
+
+
+def btt_penalty(actions: torch.Tensor, center_actions: torch.Tensor, target: float, sigma: float) -> torch.Tensor:
+    """-ln N(d; target, sigma) with its normaliser, d = divergence(actions, center_actions) (eq. 8).
+
+    The center is fixed during BTT, so its actions carry no gradient.
+    """
+    d = divergence(actions, center_actions.detach())
+    return 0.5 * ((d - target) / sigma) ** 2 + math.log(sigma * math.sqrt(2 * math.pi))
+
+
+def btt_actor_loss(q_values: torch.Tensor, actions: torch.Tensor, center_actions: torch.Tensor,
+                   target: float, sigma: float, alpha: float) -> torch.Tensor:
+    """Eq. 8: L_TD3 (eq. 4, -mean Q) + alpha * btt_penalty."""
+    return -q_values.mean() + alpha * btt_penalty(actions, center_actions, target, sigma)

@@ -1,0 +1,183 @@
+"""TD3 (section 3.2; Fujimoto et al. 2018), the learner inside every BEL offspring.
+
+Critic: eq. 3 with TD3's three tricks (twin critics and the smaller target Q, target networks
+updated by polyak averaging, clipped noise on the target action). Actor: eq. 4, or eq. 8 (BTT,
+section 4.3) when a center and a target divergence are given. Defaults are the authors' BEL
+settings: lr 1e-3, the actor updated at every critic step, polyak 0.005.
+"""
+import copy
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from btt import btt_actor_loss, divergence
+
+
+def mlp(sizes):
+    layers = []
+    for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+        layers += [nn.Linear(fan_in, fan_out), nn.ReLU()]
+    return nn.Sequential(*layers[:-1])
+
+
+class Actor(nn.Module):
+    """Deterministic policy: a ReLU MLP, tanh output scaled to [action_low, action_high]."""
+
+    def __init__(self, obs_dim, act_dim, action_low, action_high, hidden=(256, 256)):
+        super().__init__()
+        self.net = nn.Sequential(mlp([obs_dim, *hidden, act_dim]), nn.Tanh())
+        low = torch.as_tensor(action_low, dtype=torch.float32)
+        high = torch.as_tensor(action_high, dtype=torch.float32)
+        self.register_buffer("scale", (high - low) / 2)
+        self.register_buffer("offset", (high + low) / 2)
+
+    def forward(self, obs):
+        return self.offset + self.scale * self.net(obs)
+
+
+class Critic(nn.Module):
+    """Twin Q-networks Q1, Q2 (ReLU MLPs on [s, a]) held as one stack of weights.
+
+    Both heads run as one batched matmul per layer; forward returns [2, batch, 1].
+    `heads=slice(0, 1)` evaluates Q1 alone, as the actor loss needs. Initialised like nn.Linear.
+    """
+
+    def __init__(self, obs_dim, act_dim, hidden=(256, 256), n_heads=2):
+        super().__init__()
+        sizes = [obs_dim + act_dim, *hidden, 1]
+        self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            bound = 1 / math.sqrt(fan_in)
+            self.weights.append(nn.Parameter(torch.empty(n_heads, fan_in, fan_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(n_heads, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(self, obs, action, heads=slice(None)):
+        x = torch.cat([obs, action], -1)
+        x = x.expand(self.weights[0][heads].shape[0], *x.shape)
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            x = torch.baddbmm(b[heads], x, w[heads])
+            if i < len(self.weights) - 1:
+                x = torch.relu(x)
+        return x
+
+
+def transition_rows(obs, action, reward, next_obs, terminated):
+    """Transitions as ReplayBuffer rows [s, a, r, s', terminated], one per step."""
+    columns = [np.asarray(obs, np.float32), np.asarray(action, np.float32),
+               np.asarray(reward, np.float32).reshape(-1, 1), np.asarray(next_obs, np.float32),
+               np.asarray(terminated, np.float32).reshape(-1, 1)]
+    return torch.from_numpy(np.concatenate([c.reshape(len(c), -1) for c in columns], axis=1))
+
+
+class ReplayBuffer:
+    """A ring buffer of transitions (s, a, r, s', terminated) in one tensor, one row each.
+
+    One row gather per minibatch instead of five. `terminated` is 1 only for a true terminal
+    state; a time-limit truncation is stored as 0, so the target bootstraps through it.
+    """
+
+    def __init__(self, obs_dim, act_dim, capacity, device="cpu"):
+        self.capacity, self.size, self.ptr = int(capacity), 0, 0
+        self.data = torch.zeros(self.capacity, 2 * obs_dim + act_dim + 2, device=device)
+        cols = [obs_dim, act_dim, 1, obs_dim, 1]
+        self.split = lambda rows: torch.split(rows, cols, dim=-1)
+        self.obs, self.action, self.reward, self.next_obs, self.terminated = self.split(self.data)
+
+    def add(self, obs, action, reward, next_obs, terminated):
+        self.extend(transition_rows([obs], [action], [reward], [next_obs], [terminated]))
+
+    def extend(self, rows):
+        """Append rows made by `transition_rows`, oldest first, overwriting the oldest when full."""
+        for start in range(0, len(rows), self.capacity):
+            chunk = rows[start:start + self.capacity]
+            idx = (self.ptr + torch.arange(len(chunk))) % self.capacity
+            self.data[idx.to(self.data.device)] = chunk.to(self.data.device)
+            self.ptr = (self.ptr + len(chunk)) % self.capacity
+            self.size = min(self.size + len(chunk), self.capacity)
+
+    def sample(self, batch_size, generator=None):
+        """(obs, action, reward, next_obs, terminated), uniformly with replacement."""
+        idx = torch.randint(0, self.size, (batch_size,), generator=generator, device=self.data.device)
+        return self.split(self.data[idx])
+
+
+class TD3:
+    """One learner: actor, twin critic and their targets. `train` runs n gradient steps."""
+
+    def __init__(self, obs_dim, act_dim, action_low, action_high, hidden=(256, 256), *, lr=1e-3,
+                 gamma=0.99, tau=0.005, policy_noise=0.2, noise_clip=0.5, policy_delay=1,
+                 batch_size=256, alpha=1.0, sigma=0.1, device="cpu"):
+        self.lr, self.gamma, self.tau, self.batch_size = lr, gamma, tau, batch_size
+        self.policy_noise, self.noise_clip, self.policy_delay = policy_noise, noise_clip, policy_delay
+        self.alpha, self.sigma, self.device = alpha, sigma, device
+        self.critic = Critic(obs_dim, act_dim, hidden).to(device)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=True)
+        self.set_actor(Actor(obs_dim, act_dim, action_low, action_high, hidden))
+        self.n_updates = 0
+
+    def set_actor(self, actor):
+        """A new actor (a BRP offspring): its own fresh Adam, and its target reset to a copy of it."""
+        self.actor = actor.to(self.device)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=self.lr, fused=True)
+
+    def train(self, buffer, n_steps, center=None, btt_target=None, generator=None):
+        """n_steps TD3 updates on minibatches from `buffer`; the actor loss is eq. 8 given a center.
+
+        Returns the mean critic and actor losses, and with a center the mean divergence to it.
+        """
+        btt = center is not None and btt_target is not None
+        scale, low, high = self.actor.scale, self.actor.offset - self.actor.scale, self.actor.offset + self.actor.scale
+        critic_params = list(self.critic.parameters())
+        target_params = list(self.actor_target.parameters()) + list(self.critic_target.parameters())
+        online_params = list(self.actor.parameters()) + critic_params
+        sums = torch.zeros(3, device=self.device)
+        n_actor = 0
+        for _ in range(n_steps):
+            obs, action, reward, next_obs, terminated = buffer.sample(self.batch_size, generator)
+
+            # Critic, eq. 3: y = r + gamma (1 - terminated) min_j Q'_j(s', clip(pi'(s') + noise)).
+            with torch.no_grad():
+                noise = torch.randn(action.shape, generator=generator, device=self.device)
+                noise = (noise * self.policy_noise).clamp(-self.noise_clip, self.noise_clip) * scale
+                next_action = torch.clamp(self.actor_target(next_obs) + noise, low, high)
+                target_q = self.critic_target(next_obs, next_action).amin(0)
+                y = reward + self.gamma * (1 - terminated) * target_q
+            critic_loss = (self.critic(obs, action) - y).pow(2).mean((1, 2)).sum()
+            self.critic_opt.zero_grad(set_to_none=True)
+            critic_loss.backward()
+            self.critic_opt.step()
+            sums[0] += critic_loss.detach()
+            self.n_updates += 1
+            if self.n_updates % self.policy_delay:
+                continue
+
+            # Actor, eq. 4 or eq. 8. Critic weights need no gradient here, only the action does.
+            for p in critic_params:
+                p.requires_grad_(False)
+            pi = self.actor(obs)
+            q1 = self.critic(obs, pi, heads=slice(0, 1))
+            if btt:
+                with torch.no_grad():
+                    center_actions = center(obs)
+                actor_loss = btt_actor_loss(q1, pi, center_actions, btt_target, self.sigma, self.alpha)
+                sums[2] += divergence(pi.detach(), center_actions)
+            else:
+                actor_loss = -q1.mean()
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_opt.step()
+            for p in critic_params:
+                p.requires_grad_(True)
+            sums[1] += actor_loss.detach()
+            n_actor += 1
+
+            torch._foreach_lerp_(target_params, online_params, self.tau)  # polyak: p' += tau (p - p')
+        means = (sums / torch.tensor([max(n_steps, 1), max(n_actor, 1), max(n_actor, 1)], device=self.device)).tolist()
+        stats = {"critic_loss": means[0], "actor_loss": means[1]}
+        if btt:
+            stats["divergence"] = means[2]
+        return stats
