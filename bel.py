@@ -12,16 +12,20 @@ Section 4.1 and Figure 1, with the loop structure of the authors' code:
     python bel.py --env HalfCheetah-v4
 """
 import argparse
+import copy
 import csv
 import json
 import os
 import platform
+import signal
 import sys
 import time
+from multiprocessing import connection as mp_connection
 
 import gymnasium as gym
 import numpy as np
 import torch
+from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
 import delayed_env  # noqa: F401  (registers DelayedHalfCheetah-v4/-v5)
 from brp import brp, stratified_targets
@@ -68,7 +72,8 @@ def parse_args(argv=None):
     p.add_argument("--buffer-size", type=int, default=1_000_000)
     p.add_argument("--brp-states", type=int, default=256, help="buffer states on which BRP measures divergence")
     p.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice; 1 is reproducible)")
+    p.add_argument("--workers", type=int, default=0, help="processes that train the offspring (0: all in this one; at most lambda)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads per process (default: cores / workers; 1 is reproducible)")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--out", default="runs", help="folder for run directories")
     args = p.parse_args(argv)
@@ -82,6 +87,12 @@ def parse_args(argv=None):
     for name in ("sigma", "lr"):
         if not getattr(args, name) > 0:
             raise UsageError(f"--{name} must be > 0, got {getattr(args, name)}")
+    if args.workers < 0:
+        raise UsageError(f"--workers must be >= 0 (0 trains in this process), got {args.workers}")
+    if args.workers > 0 and args.device != "cpu":
+        raise UsageError("--workers runs on the CPU; use --workers 0 with --device cuda")
+    if args.threads is not None and args.threads < 1:
+        raise UsageError(f"--threads must be at least 1, got {args.threads}")
     if args.max_episode_steps is not None and args.max_episode_steps < 1:
         raise UsageError(f"--max-episode-steps must be at least 1, got {args.max_episode_steps}")
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -137,9 +148,55 @@ def evaluate(env, actor, episodes):
     return float(np.mean(returns)), float(np.std(returns))
 
 
-def stream_seeds(seed, n):
-    """n independent 32-bit seeds drawn from one run seed."""
-    return [int(s) for s in np.random.SeedSequence(seed).generate_state(n)]
+def stream_seeds(seed, n_offspring):
+    """Independent 32-bit seeds from one run seed: 4 per offspring (init, minibatches and target
+    noise, exploration noise, env resets), then 4 for the main process (center init, warm-up env,
+    evaluation env, warm-up actions / BRP / BTT targets)."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(4 * n_offspring + 4)]
+
+
+def make_learner(args, obs_dim, act_dim, space):
+    return TD3(obs_dim, act_dim, space.low, space.high, args.hidden, lr=args.lr, gamma=args.gamma,
+               tau=args.tau, batch_size=args.batch_size, alpha=args.alpha, sigma=args.sigma, device=args.device)
+
+
+class Offspring:
+    """What offspring i keeps for the whole run, wherever it runs: its TD3 learner (critics
+    included), its env and its own random streams, all made from the run seed alone."""
+
+    def __init__(self, args, i):
+        init_seed, train_seed, noise_seed, env_seed = stream_seeds(args.seed, args.n_offspring)[4 * i:4 * i + 4]
+        self.index = i
+        self.env = make_env(args.env, args.max_episode_steps)
+        self.env.reset(seed=env_seed)
+        space = self.env.action_space
+        torch.manual_seed(init_seed)
+        self.learner = make_learner(args, self.env.observation_space.shape[0], space.shape[0], space)
+        self.train_gen = torch.Generator(args.device).manual_seed(train_seed)
+        self.noise_gen = torch.Generator().manual_seed(noise_seed)
+        self.expl_noise = args.expl_noise
+
+    def step(self, buffer, job):
+        """One iteration of this offspring: take its new actor if any, train, roll out one episode.
+
+        job: {"actor": flat parameters of a new actor or None, "center": the center's or None,
+        "btt_target": float or None, "n_updates": int}. Returns its fitness, episode length,
+        transitions, trained actor parameters and loss statistics.
+        """
+        learner = self.learner
+        if job["actor"] is not None:
+            learner.set_actor(vector_to_module(job["actor"], learner.actor))
+        center = None if job["center"] is None else vector_to_module(job["center"], learner.actor)
+        stats = learner.train(buffer, job["n_updates"], center, job["btt_target"], self.train_gen)
+        ret, length, rows = rollout(self.env, learner.actor, self.expl_noise, self.noise_gen)
+        actor = parameters_to_vector(learner.actor.parameters()).detach().clone()
+        return {"return": ret, "length": length, "rows": rows, "actor": actor, "stats": stats}
+
+
+def vector_to_module(vector, like):
+    module = copy.deepcopy(like)
+    vector_to_parameters(vector.to(next(like.parameters()).device), module.parameters())
+    return module
 
 
 def make_run_dir(out, env_id, seed):
@@ -172,47 +229,123 @@ def format_time(seconds):
     return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
 
 
+class WorkerError(Exception):
+    """A worker process failed; the message names the offspring and the cause."""
+
+
+def worker_main(args, indices, buffer, conn, threads):
+    """A worker process: keeps offspring `indices` for the whole run and steps them on request."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
+    torch.set_num_threads(threads)
+    offspring = {i: Offspring(args, i) for i in indices}
+    while True:
+        try:
+            message = conn.recv()
+        except (EOFError, KeyboardInterrupt):
+            return  # the main process is gone
+        if message is None:
+            return
+        buffer.size, jobs = message
+        results = {}
+        for i, job in jobs.items():
+            try:
+                results[i] = offspring[i].step(buffer, job)
+            except Exception as e:
+                conn.send(("error", f"offspring {i} failed in its worker: {type(e).__name__}: {e}"))
+                return
+        conn.send(("ok", results))
+
+
+class WorkerPool:
+    """--workers N: offspring i lives in worker i % N for the whole run. The replay buffer is in
+    shared memory, so workers sample it in place; the main process alone writes to it."""
+
+    def __init__(self, args, n_workers, buffer, threads):
+        ctx = torch.multiprocessing.get_context("spawn")
+        buffer.data.share_memory_()
+        self.buffer, self.workers = buffer, []
+        for w in range(n_workers):
+            indices = list(range(w, args.n_offspring, n_workers))
+            conn, child_conn = ctx.Pipe()
+            proc = ctx.Process(target=worker_main, args=(args, indices, buffer, child_conn, threads), daemon=True)
+            proc.start()
+            child_conn.close()
+            self.workers.append((proc, conn, indices))
+
+    def step(self, jobs):
+        """Offspring.step for every job, in the workers; results in offspring order."""
+        for proc, conn, indices in self.workers:
+            conn.send((self.buffer.size, {i: jobs[i] for i in indices}))
+        results, waiting = {}, {conn: (proc, indices) for proc, conn, indices in self.workers}
+        while waiting:
+            ready = mp_connection.wait(list(waiting) + [proc.sentinel for proc, _ in waiting.values()])
+            for conn, (proc, indices) in list(waiting.items()):
+                if conn in ready:
+                    try:
+                        status, payload = conn.recv()
+                    except EOFError:
+                        status, payload = "error", None
+                    if status == "ok":
+                        results.update(payload)
+                        del waiting[conn]
+                        continue
+                    raise WorkerError(payload or self.death(proc, indices))
+                if proc.sentinel in ready:
+                    raise WorkerError(self.death(proc, indices))
+        return [results[i] for i in range(len(jobs))]
+
+    @staticmethod
+    def death(proc, indices):
+        proc.join(1)
+        code = proc.exitcode
+        cause = f"killed by {signal.Signals(-code).name}" if code is not None and code < 0 else f"exit code {code}"
+        return f"the worker of offspring {', '.join(map(str, indices))} died ({cause})"
+
+    def close(self):
+        for proc, conn, _ in self.workers:
+            try:
+                conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+        for proc, _, _ in self.workers:
+            proc.join(2)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+
+
 def run(args):
     """Runs BEL as `args` say; returns the run folder."""
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
     n = args.n_offspring
-    env_id = args.env
-    # Each offspring has its own streams (minibatches and target noise, exploration noise, env
-    # resets), so its run does not depend on where or in which order it is computed.
-    seeds = stream_seeds(args.seed, 3 * n + 3)
-    train_gens = [torch.Generator().manual_seed(s) for s in seeds[:n]]
-    noise_gens = [torch.Generator().manual_seed(s) for s in seeds[n:2 * n]]
-    envs = [make_env(env_id, args.max_episode_steps) for _ in range(n)]
-    for env, s in zip(envs, seeds[2 * n:3 * n]):
-        env.reset(seed=s)
-    warmup_env, eval_env = make_env(env_id, args.max_episode_steps), make_env(env_id, args.max_episode_steps)
-    warmup_env.reset(seed=seeds[3 * n])
-    eval_env.reset(seed=seeds[3 * n + 1])
-    main_gen = torch.Generator().manual_seed(seeds[3 * n + 2])  # warm-up actions, BRP, BTT targets
-
-    space = envs[0].action_space
-    obs_dim, act_dim = envs[0].observation_space.shape[0], space.shape[0]
-    episode_limit = envs[0].spec.max_episode_steps
-    learners = [TD3(obs_dim, act_dim, space.low, space.high, args.hidden, lr=args.lr, gamma=args.gamma,
-                    tau=args.tau, batch_size=args.batch_size, alpha=args.alpha, sigma=args.sigma,
-                    device=args.device) for _ in range(n)]
+    n_workers = min(args.workers, n)
+    threads = args.threads or max(1, (os.cpu_count() or 1) // max(n_workers, 1))
+    torch.set_num_threads(threads)
+    seeds = stream_seeds(args.seed, n)[4 * n:]
+    warmup_env, eval_env = make_env(args.env, args.max_episode_steps), make_env(args.env, args.max_episode_steps)
+    warmup_env.reset(seed=seeds[1])
+    eval_env.reset(seed=seeds[2])
+    main_gen = torch.Generator().manual_seed(seeds[3])  # warm-up actions, BRP, BTT targets, distillation
+    space = eval_env.action_space
+    obs_dim, act_dim = eval_env.observation_space.shape[0], space.shape[0]
+    episode_limit = eval_env.spec.max_episode_steps
     buffer = ReplayBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_steps), args.device)
-    # Generation 0: independent random actors, no BTT; its center is a random actor until the first tell.
+    # Generation 0: independent random actors and no BTT; until the first tell the center is a random actor.
+    torch.manual_seed(seeds[0])
     center = Actor(obs_dim, act_dim, space.low, space.high, args.hidden).to(args.device)
-    btt_targets = [None] * n
+    offspring, btt_targets = [None] * n, [None] * n
 
-    run_dir = make_run_dir(args.out, env_id, args.seed)
+    run_dir = make_run_dir(args.out, args.env, args.seed)
     config = dict(vars(args), obs_dim=obs_dim, act_dim=act_dim, action_low=space.low.tolist(),
-                  action_high=space.high.tolist(), episode_limit=episode_limit, versions=versions())
+                  action_high=space.high.tolist(), episode_limit=episode_limit, threads=threads,
+                  versions=versions())
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump(config, f, indent=2)
     eval_file = open(os.path.join(run_dir, "eval.csv"), "w", newline="")
     eval_csv = csv.writer(eval_file)
     eval_csv.writerow(["steps", "generation", "updates", "wall_time", "return_mean", "return_std"])
     eval_file.flush()
-    print(f"BEL on {env_id}, lambda={n}, {args.total_steps} env steps -> {run_dir}", flush=True)
+    where = f"{n_workers} worker processes x {threads} threads" if n_workers else f"one process, {threads} threads"
+    print(f"BEL on {args.env}, lambda={n}, {args.total_steps} env steps, {where} -> {run_dir}", flush=True)
 
     start = time.time()
     env_steps, generation, updates, next_eval, last_eval = 0, 0, 0, args.eval_every, float("nan")
@@ -243,47 +376,51 @@ def run(args):
     buffer.extend(transition_rows(*zip(*steps)))
     lengths = lengths or [len(steps)]
     maybe_evaluate(force=env_steps >= args.total_steps)
-    train_start, train_start_steps = time.time(), env_steps
 
-    since_tell = 0
-    while env_steps < args.total_steps:
-        # Train: one gradient step per env step of the whole population, as the authors do.
-        n_updates = round(np.mean(lengths) * n)
-        for i, learner in enumerate(learners):
-            learner.train(buffer, n_updates, center if generation > 0 else None, btt_targets[i], train_gens[i])
-        updates += n_updates
-        since_tell += n_updates
+    # The offspring live here (--workers 0) or in worker processes; either way each one runs Offspring.step.
+    pool = WorkerPool(args, n_workers, buffer, threads) if n_workers else None
+    local = None if pool else [Offspring(args, i) for i in range(n)]
+    train_start, train_start_steps, since_tell = time.time(), env_steps, 0
+    try:
+        while env_steps < args.total_steps:
+            # Train, then roll out: every learner takes one gradient step per env step of the whole
+            # population (as the authors do), then runs one noisy episode whose return is its fitness.
+            n_updates = round(np.mean(lengths) * n)
+            center_vec = parameters_to_vector(center.parameters()).detach() if generation > 0 else None
+            jobs = [{"actor": offspring[i], "center": center_vec, "btt_target": btt_targets[i],
+                     "n_updates": n_updates} for i in range(n)]
+            results = pool.step(jobs) if pool else [o.step(buffer, job) for o, job in zip(local, jobs)]
+            for r in results:
+                buffer.extend(r["rows"])
+            returns, lengths = [r["return"] for r in results], [r["length"] for r in results]
+            env_steps += sum(lengths)
+            updates += n_updates
+            since_tell += n_updates
+            offspring = [None] * n
 
-        # Roll out: one noisy episode per offspring, its return the fitness.
-        returns, lengths = [], []
-        for i, learner in enumerate(learners):
-            ret, length, rows = rollout(envs[i], learner.actor, args.expl_noise, noise_gens[i])
-            buffer.extend(rows)
-            returns.append(ret)
-            lengths.append(length)
-        env_steps += sum(lengths)
+            # Tell, then ask: a new generation once lambda full episodes' worth of updates is done.
+            if since_tell >= n * episode_limit:
+                actors = [vector_to_module(r["actor"], center) for r in results]
+                if args.recombine == "linear":
+                    center = recombine(actors, returns)
+                else:
+                    center = distill(center, actors, returns, buffer.sample(10_000, main_gen)[0], generator=main_gen)
+                states = buffer.sample(args.brp_states, main_gen)[0]
+                children, _ = brp(center, states, n, args.brp_max_delta, generator=main_gen)
+                offspring = [parameters_to_vector(c.parameters()).detach() for c in children]
+                btt_targets = stratified_targets(n, args.btt_max_delta, main_gen)
+                generation += 1
+                since_tell = 0
 
-        # Tell and ask: a new generation once lambda full-length episodes' worth of updates is done.
-        if since_tell >= n * episode_limit:
-            actors = [learner.actor for learner in learners]
-            if args.recombine == "linear":
-                center = recombine(actors, returns)
-            else:
-                center = distill(center, actors, returns, buffer.sample(10_000, main_gen)[0], generator=main_gen)
-            states = buffer.sample(args.brp_states, main_gen)[0]
-            offspring, _ = brp(center, states, n, args.brp_max_delta, generator=main_gen)
-            btt_targets = stratified_targets(n, args.btt_max_delta, main_gen)
-            for learner, actor in zip(learners, offspring):
-                learner.set_actor(actor)
-            generation += 1
-            since_tell = 0
-
-        maybe_evaluate(force=env_steps >= args.total_steps)
-        rate = (env_steps - train_start_steps) / max(time.time() - train_start, 1e-9)
-        print(f"steps {env_steps}/{args.total_steps} ({100 * env_steps / args.total_steps:5.1f}%) | "
-              f"gen {generation} | best fitness {max(returns):.1f} | eval {last_eval:.1f} | "
-              f"{rate:.1f} steps/s | ETA {format_time(max(args.total_steps - env_steps, 0) / rate)}", flush=True)
-    eval_file.close()
+            maybe_evaluate(force=env_steps >= args.total_steps)
+            rate = (env_steps - train_start_steps) / max(time.time() - train_start, 1e-9)
+            print(f"steps {env_steps}/{args.total_steps} ({min(100, 100 * env_steps / args.total_steps):5.1f}%) | "
+                  f"gen {generation} | best fitness {max(returns):.1f} | eval {last_eval:.1f} | "
+                  f"{rate:.1f} steps/s | ETA {format_time(max(args.total_steps - env_steps, 0) / rate)}", flush=True)
+    finally:
+        if pool:
+            pool.close()
+        eval_file.close()
     print(f"done in {format_time(time.time() - start)}: {run_dir}", flush=True)
     return run_dir
 
@@ -294,6 +431,12 @@ def main(argv=None):
     except UsageError as e:
         print(f"bel.py: error: {e}", file=sys.stderr)
         sys.exit(2)
+    except WorkerError as e:
+        print(f"bel.py: error: {e}", file=sys.stderr)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        print("bel.py: interrupted; every file written so far is complete", file=sys.stderr)
+        sys.exit(130)
 
 
 if __name__ == "__main__":

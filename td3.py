@@ -80,10 +80,8 @@ class ReplayBuffer:
 
     def __init__(self, obs_dim, act_dim, capacity, device="cpu"):
         self.capacity, self.size, self.ptr = int(capacity), 0, 0
-        self.data = torch.zeros(self.capacity, 2 * obs_dim + act_dim + 2, device=device)
-        cols = [obs_dim, act_dim, 1, obs_dim, 1]
-        self.split = lambda rows: torch.split(rows, cols, dim=-1)
-        self.obs, self.action, self.reward, self.next_obs, self.terminated = self.split(self.data)
+        self.columns = [obs_dim, act_dim, 1, obs_dim, 1]
+        self.data = torch.zeros(self.capacity, sum(self.columns), device=device)
 
     def add(self, obs, action, reward, next_obs, terminated):
         self.extend(transition_rows([obs], [action], [reward], [next_obs], [terminated]))
@@ -100,7 +98,7 @@ class ReplayBuffer:
     def sample(self, batch_size, generator=None):
         """(obs, action, reward, next_obs, terminated), uniformly with replacement."""
         idx = torch.randint(0, self.size, (batch_size,), generator=generator, device=self.data.device)
-        return self.split(self.data[idx])
+        return torch.split(self.data[idx], self.columns, dim=-1)
 
 
 class TD3:
