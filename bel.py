@@ -283,7 +283,7 @@ class WorkerPool:
                 if conn in ready:
                     try:
                         status, payload = conn.recv()
-                    except EOFError:
+                    except (EOFError, OSError):
                         status, payload = "error", None
                     if status == "ok":
                         results.update(payload)

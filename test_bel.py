@@ -1,0 +1,198 @@
+"""End-to-end tests of bel.py: the loop, its files, reproducibility, workers, bad input."""
+import csv
+import json
+import multiprocessing
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import bel
+from td3 import Actor
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+# A tiny run: lambda = 2, 200-step episodes, so every iteration (2 x 200 updates) ends a generation.
+TINY = ["--env", "HalfCheetah-v4", "--n-offspring", "2", "--hidden", "16,16", "--batch-size", "16",
+        "--warmup-steps", "400", "--total-steps", "1400", "--eval-every", "400", "--eval-episodes", "2",
+        "--max-episode-steps", "200", "--brp-states", "64", "--threads", "1"]
+
+
+class CrashInWorker(gym.Wrapper):
+    """HalfCheetah whose simulator raises, but only inside a worker process."""
+
+    def step(self, action):
+        if multiprocessing.parent_process() is not None:
+            raise RuntimeError("simulated simulator crash")
+        return self.env.step(action)
+
+
+gym.register("CrashInWorker-v0", entry_point=lambda **kw: CrashInWorker(gym.make("HalfCheetah-v4", **kw)),
+             max_episode_steps=200)
+
+
+def tiny_run(tmp_path, *extra):
+    return bel.run(bel.parse_args(TINY + ["--out", str(tmp_path), *extra]))
+
+
+def read_eval(run_dir):
+    with open(os.path.join(run_dir, "eval.csv")) as f:
+        return list(csv.DictReader(f))
+
+
+def load_center(run_dir):
+    with open(os.path.join(run_dir, "config.json")) as f:
+        cfg = json.load(f)
+    actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
+    actor.load_state_dict(torch.load(os.path.join(run_dir, "center.pt")))
+    return actor, cfg
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    return tiny_run(tmp_path_factory.mktemp("first"))
+
+
+def test_run_writes_its_files(first_run):
+    """A short run evaluates every --eval-every steps, through new generations, and writes a loadable center."""
+    rows = read_eval(first_run)
+    assert {"steps", "generation", "wall_time", "return_mean", "return_std"} <= set(rows[0])
+    steps = [int(r["steps"]) for r in rows]
+    assert steps[0] == 400 and steps[-1] >= 1400
+    # one evaluation per crossed multiple of 400 env steps (each iteration adds 2 x 200 steps)
+    assert all(b // 400 > a // 400 for a, b in zip(steps, steps[1:]))
+    assert int(rows[-1]["generation"]) >= 2
+    actor, cfg = load_center(first_run)
+    assert cfg["n_offspring"] == 2 and cfg["versions"]["torch"] == torch.__version__
+    env = gym.make("HalfCheetah-v4", max_episode_steps=50)
+    obs, _ = env.reset(seed=1)
+    ret = 0.0
+    for _ in range(50):
+        with torch.no_grad():
+            a = actor(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+        assert np.all(a >= env.action_space.low) and np.all(a <= env.action_space.high)
+        obs, r, *_ = env.step(a)
+        ret += r
+    assert np.isfinite(ret)
+
+
+def test_same_seed_same_run(first_run, tmp_path):
+    """Same seed, same CPU, one thread: the second run's evaluation returns are identical."""
+    again = tiny_run(tmp_path)
+    assert [r["return_mean"] for r in read_eval(again)] == [r["return_mean"] for r in read_eval(first_run)]
+    other = tiny_run(tmp_path, "--seed", "1")
+    assert [r["return_mean"] for r in read_eval(other)] != [r["return_mean"] for r in read_eval(first_run)]
+
+
+def test_workers_give_the_sequential_run(first_run, tmp_path):
+    """--workers 2 (each offspring with its own streams) gives the --workers 0 run: same returns, same center."""
+    parallel = tiny_run(tmp_path, "--workers", "2")
+    assert [r["return_mean"] for r in read_eval(parallel)] == [r["return_mean"] for r in read_eval(first_run)]
+    a, _ = load_center(first_run)
+    b, _ = load_center(parallel)
+    for p, q in zip(a.parameters(), b.parameters()):
+        assert torch.allclose(p, q, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--env", "NoSuchEnv-v0"], "cannot make env"),
+    (["--env", "CartPole-v1"], "Discrete action space"),
+    (["--n-offspring", "0"], "--n-offspring"),
+    (["--brp-max-delta", "-0.1"], "--brp-max-delta"),
+    (["--btt-max-delta", "-1"], "--btt-max-delta"),
+    (["--sigma", "-0.1"], "--sigma"),
+    (["--hidden", "256,abc"], "--hidden"),
+    (["--workers", "-1"], "--workers"),
+])
+def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
+    """Bad input: one line on stderr that names the problem, exit code 2, no run folder."""
+    with pytest.raises(SystemExit) as exit_info:
+        bel.main(argv + ["--out", str(tmp_path)])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0] and err[0].startswith("bel.py: error:")
+    assert not os.listdir(tmp_path)
+
+
+def test_bad_input_from_the_shell_has_no_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, "bel.py", "--env", "CartPole-v1", "--out", str(tmp_path)],
+                          cwd=HERE, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and "BEL needs a bounded Box" in proc.stderr
+
+
+def children(pid):
+    """Worker processes of `pid` (multiprocessing's spawned children, not its resource tracker)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{entry}/cmdline") as f:
+                cmd = f.read()
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == pid and "spawn_main" in cmd:
+            found.append(int(entry))
+    return found
+
+
+def start_parallel_run(tmp_path, env="HalfCheetah-v4"):
+    argv = [a if a != "HalfCheetah-v4" else env for a in TINY]
+    argv += ["--total-steps", "1000000", "--workers", "2", "--out", str(tmp_path)]
+    proc = subprocess.Popen([sys.executable, "bel.py", *argv], cwd=HERE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    return proc
+
+
+def wait_for_workers(proc, n=2, timeout=60):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        kids = children(proc.pid)
+        if len(kids) == n:
+            return kids
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.2)
+    raise AssertionError("workers did not start")
+
+
+def test_killed_worker_ends_the_run(tmp_path):
+    """A worker killed by a signal ends the run within seconds, naming its offspring; no orphans."""
+    proc = start_parallel_run(tmp_path)
+    kids = wait_for_workers(proc)
+    time.sleep(2)
+    victim = sorted(kids)[1]  # spawned second: the worker of offspring 1
+    os.kill(victim, signal.SIGKILL)
+    t = time.time()
+    _, err = proc.communicate(timeout=30)
+    assert time.time() - t < 15
+    assert proc.returncode == 1 and "Traceback" not in err
+    assert "offspring 1" in err and "SIGKILL" in err
+    time.sleep(0.5)
+    assert all(not os.path.exists(f"/proc/{k}") or open(f"/proc/{k}/stat").read().split()[2] == "Z" for k in kids)
+
+
+def test_failing_worker_ends_the_run(tmp_path):
+    """An exception inside a worker ends the run with its offspring and cause, exit code 1."""
+    proc = start_parallel_run(tmp_path, env="test_bel:CrashInWorker-v0")
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1 and "Traceback" not in err
+    assert re.search(r"offspring [01] failed", err) and "simulated simulator crash" in err
+
+
+def test_ctrl_c_stops_every_process(tmp_path):
+    """SIGINT to the main process stops it and its workers."""
+    proc = start_parallel_run(tmp_path)
+    kids = wait_for_workers(proc)
+    time.sleep(1)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert "Traceback" not in err
+    time.sleep(1)
+    assert not any(os.path.exists(f"/proc/{k}") and open(f"/proc/{k}/stat").read().split()[2] != "Z" for k in kids)
