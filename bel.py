@@ -187,7 +187,9 @@ class Offspring:
         if job["actor"] is not None:
             learner.set_actor(vector_to_module(job["actor"], learner.actor))
         center = None if job["center"] is None else vector_to_module(job["center"], learner.actor)
+        t = time.perf_counter()
         stats = learner.train(buffer, job["n_updates"], center, job["btt_target"], self.train_gen)
+        stats["train_seconds"] = time.perf_counter() - t
         ret, length, rows = rollout(self.env, learner.actor, self.expl_noise, self.noise_gen)
         actor = parameters_to_vector(learner.actor.parameters()).detach().clone()
         return {"return": ret, "length": length, "rows": rows, "actor": actor, "stats": stats}
@@ -342,13 +344,14 @@ def run(args):
         json.dump(config, f, indent=2)
     eval_file = open(os.path.join(run_dir, "eval.csv"), "w", newline="")
     eval_csv = csv.writer(eval_file)
-    eval_csv.writerow(["steps", "generation", "updates", "wall_time", "return_mean", "return_std"])
+    eval_csv.writerow(["steps", "generation", "updates", "wall_time", "update_time", "return_mean", "return_std"])
     eval_file.flush()
     where = f"{n_workers} worker processes x {threads} threads" if n_workers else f"one process, {threads} threads"
     print(f"BEL on {args.env}, lambda={n}, {args.total_steps} env steps, {where} -> {run_dir}", flush=True)
 
     start = time.time()
     env_steps, generation, updates, next_eval, last_eval = 0, 0, 0, args.eval_every, float("nan")
+    update_time = 0.0  # wall seconds of gradient updates: per iteration, the busiest process's
 
     def maybe_evaluate(force=False):
         nonlocal next_eval, last_eval
@@ -356,7 +359,8 @@ def run(args):
             return
         mean, std = evaluate(eval_env, center, args.eval_episodes)
         last_eval = mean
-        eval_csv.writerow([env_steps, generation, updates, f"{time.time() - start:.2f}", f"{mean:.6f}", f"{std:.6f}"])
+        eval_csv.writerow([env_steps, generation, updates, f"{time.time() - start:.2f}", f"{update_time:.2f}",
+                           f"{mean:.6f}", f"{std:.6f}"])
         eval_file.flush()
         save_atomic(center.state_dict(), os.path.join(run_dir, "center.pt"))
         next_eval = (env_steps // args.eval_every + 1) * args.eval_every
@@ -392,6 +396,8 @@ def run(args):
             results = pool.step(jobs) if pool else [o.step(buffer, job) for o, job in zip(local, jobs)]
             for r in results:
                 buffer.extend(r["rows"])
+            procs = max(n_workers, 1)
+            update_time += max(sum(r["stats"]["train_seconds"] for r in results[w::procs]) for w in range(procs))
             returns, lengths = [r["return"] for r in results], [r["length"] for r in results]
             env_steps += sum(lengths)
             updates += n_updates

@@ -123,10 +123,13 @@ def stratified_targets(n: int, max_delta: float, generator: torch.Generator = No
                        floor: float = 0.01) -> list:
     """n targets ~ U[0, max_delta], one per equal bin, shuffled, as in the authors' code.
 
-    The authors clip targets below at 0.01 (never above max_delta here); max_delta = 0 gives zeros.
+    The authors clip targets below at 0.01; we clip only when max_delta exceeds that floor, so a
+    smaller max_delta still gives a spread, and max_delta = 0 gives zeros.
     """
     bins = (torch.arange(n, dtype=torch.float64) + torch.rand(n, generator=generator, dtype=torch.float64)) / n
-    targets = (bins * max_delta).clamp(min=min(floor, max_delta))
+    targets = bins * max_delta
+    if max_delta > floor:
+        targets = targets.clamp(min=floor)
     return targets[torch.randperm(n, generator=generator)].tolist()
 
 

@@ -5,13 +5,16 @@ Importing this module registers DelayedHalfCheetah-v4 and DelayedHalfCheetah-v5 
 import gymnasium as gym
 
 
-class DelayedReward(gym.Wrapper):
+class DelayedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Zero reward, except every `delay` steps and at the episode's end (termination or
     truncation), when the sum accumulated since the last release is returned. Observations,
-    terminations and truncations pass through; an episode's return is unchanged."""
+    terminations and truncations pass through; an episode's return is unchanged.
+
+    It must wrap the time limit, or the reward held at a truncation is lost."""
 
     def __init__(self, env, delay=20):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, delay=delay)
+        gym.Wrapper.__init__(self, env)
         if delay < 1:
             raise ValueError(f"delay must be >= 1, got {delay}")
         self.delay, self._held, self._t = delay, 0.0, 0
@@ -31,11 +34,12 @@ class DelayedReward(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-def make_delayed_half_cheetah(version="v4", delay=20, **kwargs):
-    return DelayedReward(gym.make(f"HalfCheetah-{version}", **kwargs), delay)
-
-
+# The plain HalfCheetah spec plus DelayedReward as an additional wrapper: gymnasium applies those
+# outside its TimeLimit, also when gymnasium.make(..., max_episode_steps=N) overrides the limit.
 for _version in ("v4", "v5"):
     if f"DelayedHalfCheetah-{_version}" not in gym.registry:
-        gym.register(f"DelayedHalfCheetah-{_version}", entry_point=make_delayed_half_cheetah,
-                     kwargs={"version": _version})
+        _base = gym.spec(f"HalfCheetah-{_version}")
+        gym.register(f"DelayedHalfCheetah-{_version}", entry_point=_base.entry_point, kwargs=_base.kwargs,
+                     max_episode_steps=_base.max_episode_steps,
+                     additional_wrappers=(gym.envs.registration.WrapperSpec(
+                         "DelayedReward", f"{__name__}:DelayedReward", {"delay": 20}),))

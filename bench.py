@@ -1,0 +1,242 @@
+"""Where BEL's time goes on this machine, measured side by side.
+
+    python bench.py           the table for the README (about six minutes on 2 cores)
+    python bench.py --quick   the same table at small sizes, in well under a minute (for the tests)
+
+1. one TD3 update, ours (td3.py) against a plain Fujimoto-style reference written below, one thread
+2. BRP for 5 offspring: median time and the share of offspring within eps of their target
+3. training throughput of one generation (lambda = 5) in gradient updates per second
+4. the share of a short full run's wall time spent outside gradient updates
+5. from these, the expected wall time of a 1M-step run
+"""
+import argparse
+import contextlib
+import copy
+import csv
+import os
+import platform
+import statistics
+import tempfile
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+import bel
+from brp import brp, divergence
+from td3 import TD3, Actor, ReplayBuffer, transition_rows
+
+OBS, ACT = 17, 6  # HalfCheetah
+
+
+class RefActor(nn.Module):
+    def __init__(self, state_dim, action_dim, max_action, hidden):
+        super().__init__()
+        self.l1, self.l2, self.l3 = nn.Linear(state_dim, hidden), nn.Linear(hidden, hidden), nn.Linear(hidden, action_dim)
+        self.max_action = max_action
+
+    def forward(self, state):
+        return self.max_action * torch.tanh(self.l3(F.relu(self.l2(F.relu(self.l1(state))))))
+
+
+class RefCritic(nn.Module):
+    def __init__(self, state_dim, action_dim, hidden):
+        super().__init__()
+        self.l1, self.l2, self.l3 = nn.Linear(state_dim + action_dim, hidden), nn.Linear(hidden, hidden), nn.Linear(hidden, 1)
+        self.l4, self.l5, self.l6 = nn.Linear(state_dim + action_dim, hidden), nn.Linear(hidden, hidden), nn.Linear(hidden, 1)
+
+    def forward(self, state, action):
+        sa = torch.cat([state, action], 1)
+        return self.Q1(state, action), self.l6(F.relu(self.l5(F.relu(self.l4(sa)))))
+
+    def Q1(self, state, action):
+        sa = torch.cat([state, action], 1)
+        return self.l3(F.relu(self.l2(F.relu(self.l1(sa)))))
+
+
+class RefTD3:
+    """Fujimoto's TD3 update as published, with BEL's settings: lr 1e-3, the actor every step."""
+
+    def __init__(self, state_dim, action_dim, hidden, lr=1e-3, discount=0.99, tau=0.005,
+                 policy_noise=0.2, noise_clip=0.5):
+        self.actor = RefActor(state_dim, action_dim, 1.0, hidden)
+        self.actor_target = copy.deepcopy(self.actor)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=lr)
+        self.critic = RefCritic(state_dim, action_dim, hidden)
+        self.critic_target = copy.deepcopy(self.critic)
+        self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), lr=lr)
+        self.discount, self.tau, self.policy_noise, self.noise_clip = discount, tau, policy_noise, noise_clip
+
+    def train(self, buf, batch_size):
+        ind = np.random.randint(0, buf["size"], size=batch_size)
+        state, action, next_state = (torch.FloatTensor(buf[k][ind]) for k in ("state", "action", "next_state"))
+        reward, not_done = torch.FloatTensor(buf["reward"][ind]), torch.FloatTensor(buf["not_done"][ind])
+        with torch.no_grad():
+            noise = (torch.randn_like(action) * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
+            next_action = (self.actor_target(next_state) + noise).clamp(-1.0, 1.0)
+            target_q1, target_q2 = self.critic_target(next_state, next_action)
+            target_q = reward + not_done * self.discount * torch.min(target_q1, target_q2)
+        current_q1, current_q2 = self.critic(state, action)
+        critic_loss = F.mse_loss(current_q1, target_q) + F.mse_loss(current_q2, target_q)
+        self.critic_optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic_optimizer.step()
+        actor_loss = -self.critic.Q1(state, self.actor(state)).mean()
+        self.actor_optimizer.zero_grad()
+        actor_loss.backward()
+        self.actor_optimizer.step()
+        for net, target in ((self.critic, self.critic_target), (self.actor, self.actor_target)):
+            for param, target_param in zip(net.parameters(), target.parameters()):
+                target_param.data.copy_(self.tau * param.data + (1 - self.tau) * target_param.data)
+
+
+def random_transitions(n, seed=0):
+    """n HalfCheetah transitions under uniformly random actions, as ReplayBuffer rows."""
+    env = gym.make("HalfCheetah-v4")
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    steps = []
+    for _ in range(n):
+        action = rng.uniform(-1, 1, ACT).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        steps.append((obs, action, reward, next_obs, terminated))
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    return transition_rows(*zip(*steps))
+
+
+def bench_update(rows, hidden, batch, block, repeats):
+    """Seconds per update, ours and the reference, alternating blocks in one process, one thread."""
+    torch.set_num_threads(1)
+    buffer = ReplayBuffer(OBS, ACT, len(rows))
+    buffer.extend(rows)
+    obs, action, reward, next_obs, terminated = (x.numpy() for x in torch.split(rows, buffer.columns, dim=1))
+    ref_buf = {"state": obs, "action": action, "reward": reward, "next_state": next_obs,
+               "not_done": 1 - terminated, "size": len(rows)}
+    ours, ref = TD3(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden, batch_size=batch), RefTD3(OBS, ACT, hidden[0])
+    gen = torch.Generator().manual_seed(0)
+    ours.train(buffer, block, generator=gen)
+    for _ in range(block):
+        ref.train(ref_buf, batch)
+    times = {"ours": [], "ref": []}
+    for _ in range(repeats):
+        t = time.perf_counter()
+        ours.train(buffer, block, generator=gen)
+        times["ours"].append((time.perf_counter() - t) / block)
+        t = time.perf_counter()
+        for _ in range(block):
+            ref.train(ref_buf, batch)
+        times["ref"].append((time.perf_counter() - t) / block)
+    return statistics.median(times["ours"]), statistics.median(times["ref"])
+
+
+def bench_brp(rows, hidden, repeats, n=5, max_delta=0.1, eps=5e-3):
+    """Median seconds for Algorithm 1 with n offspring, and the share within eps (checked here)."""
+    torch.set_num_threads(1)
+    times, hits, total = [], 0, 0
+    for rep in range(repeats):
+        torch.manual_seed(rep)
+        center = Actor(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden)
+        gen = torch.Generator().manual_seed(rep)
+        states = rows[torch.randint(0, len(rows), (256,), generator=gen), :OBS]
+        t = time.perf_counter()
+        children, targets = brp(center, states, n, max_delta, eps=eps, generator=gen)
+        times.append(time.perf_counter() - t)
+        with torch.no_grad():
+            a = center(states)
+            hits += sum(abs(divergence(c(states), a).item() - d) <= eps for c, d in zip(children, targets))
+        total += n
+    return statistics.median(times), hits / total
+
+
+def bench_throughput(rows, hidden, batch, n_updates, workers, threads):
+    """Gradient updates per second of lambda = 5 learners for one generation's training."""
+    args = bel.parse_args(["--hidden", ",".join(map(str, hidden)), "--batch-size", str(batch),
+                           "--workers", str(workers), "--threads", str(threads), "--max-episode-steps", "20"])
+    torch.set_num_threads(threads)
+    buffer = ReplayBuffer(OBS, ACT, len(rows))
+    buffer.extend(rows)
+    pool = bel.WorkerPool(args, workers, buffer, threads) if workers else None
+    local = None if pool else [bel.Offspring(args, i) for i in range(args.n_offspring)]
+    try:
+        def generation(k):
+            jobs = [{"actor": None, "center": None, "btt_target": None, "n_updates": k}] * args.n_offspring
+            return pool.step(jobs) if pool else [o.step(buffer, job) for o, job in zip(local, jobs)]
+        generation(5)  # start-up: process spawn, first allocations
+        t = time.perf_counter()
+        generation(n_updates)
+        return args.n_offspring * n_updates / (time.perf_counter() - t)
+    finally:
+        if pool:
+            pool.close()
+
+
+def bench_run(argv):
+    """A short BEL run: (wall seconds, seconds in gradient updates) from its last eval.csv row."""
+    with tempfile.TemporaryDirectory() as out:
+        t = time.perf_counter()
+        run_dir = bel.run(bel.parse_args(argv + ["--out", out]))
+        wall = time.perf_counter() - t
+        with open(os.path.join(run_dir, "eval.csv")) as f:
+            last = list(csv.DictReader(f))[-1]
+    return wall, float(last["update_time"])
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="small sizes and few repeats, under a minute")
+    quick = p.parse_args().quick
+    hidden, batch = ((64, 64), 64) if quick else ((256, 256), 256)
+    run_argv = (["--hidden", "64,64", "--batch-size", "64", "--total-steps", "1500", "--warmup-steps", "1000",
+                 "--max-episode-steps", "100", "--eval-every", "1000", "--eval-episodes", "2"] if quick else
+                ["--total-steps", "15000", "--warmup-steps", "10000", "--eval-every", "10000"])
+    rows = random_transitions(2000 if quick else 20000)
+    cores = os.cpu_count()
+
+    t_ours, t_ref = bench_update(rows, hidden, batch, block=10 if quick else 50, repeats=3 if quick else 10)
+    t_brp, within = bench_brp(rows, (256, 256), repeats=3 if quick else 20)
+    k = 20 if quick else 1000
+    thr = {(w, t): bench_throughput(rows, hidden, batch, k, w, t) for w, t in ((0, 1), (0, cores), (2, 1))}
+    wall, in_updates = quiet(bench_run, run_argv) if quick else bench_run(run_argv)
+    outside = 1 - in_updates / wall
+    best = max(thr.values())
+    n_updates_1m = 5 * (1_000_000 - 10_000)
+    hours = n_updates_1m / best / (1 - outside) / 3600
+
+    size = f"{hidden[0]}-{hidden[1]}, batch {batch}"
+    print(f"\nmachine: {platform.processor() or platform.machine()}, {cpu_model()}, {cores} cores, "
+          f"torch {torch.__version__}; {'--quick' if quick else 'full'} settings: {size}\n")
+    print("| measure | value | target |\n|---|---|---|")
+    print(f"| 1. TD3 update, one thread ({size}): ours / reference | {1e3 * t_ours:.2f} ms / {1e3 * t_ref:.2f} ms"
+          f" = **{t_ours / t_ref:.2f}** | <= 0.9 |")
+    print(f"| 2. BRP, 5 offspring, 256-256, 256 states: median time; within eps | {t_brp:.3f} s; "
+          f"{100 * within:.0f}% | <= 0.2 s; 100% |")
+    base = thr[(0, 1)]
+    for (w, t), v in thr.items():
+        label = f"--workers {w} --threads {t}"
+        print(f"| 3. training throughput, lambda 5, {label} | {v:.0f} updates/s ({v / base:.2f}x) |"
+              f"{' >= 1.8x' if w == 2 else ''} |")
+    print(f"| 4. share of wall time outside updates, `bel.py {' '.join(run_argv)}` | {100 * outside:.1f}% "
+          f"({wall:.0f} s wall) | <= 10% |")
+    print(f"| 5. expected 1M-step run at {size} ({n_updates_1m / 1e6:.2f}M updates at the best throughput) |"
+          f" {hours:.1f} h | |")
+
+
+def quiet(fn, *a):
+    """Runs fn with stdout silenced (the --quick run's progress lines)."""
+    with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
+        return fn(*a)
+
+
+def cpu_model():
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return "unknown CPU"
+
+
+if __name__ == "__main__":
+    main()
