@@ -9,18 +9,22 @@ Section 4.1 and Figure 1, with the loop structure of the authors' code:
       tell      once enough gradient steps are done: recombine by fitness rank -> new center
       ask       BRP (Algorithm 1) -> new offspring actors, and new BTT targets
 
-    python bel.py --env HalfCheetah-v4
+    python bel.py --env HalfCheetah-v4                 train (writes runs/<env>__bel__seed0__<time>/)
+    python bel.py --resume RUN_DIR                     continue a run from its last checkpoint
+    python bel.py --play RUN_DIR [--episodes N]        returns of its center policy
 """
 import argparse
 import copy
 import csv
 import json
+import math
 import os
 import platform
 import signal
 import sys
 import time
 from multiprocessing import connection as mp_connection
+from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -28,13 +32,17 @@ import torch
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
 import delayed_env  # noqa: F401  (registers DelayedHalfCheetah-v4/-v5)
-from brp import brp, stratified_targets
+from brp import brp, divergence, stratified_targets
 from recombine import distill, recombine
 from td3 import TD3, Actor, ReplayBuffer, transition_rows
 
 
 class UsageError(Exception):
     """Bad input: reported as one line, exit code 2."""
+
+
+class RunError(Exception):
+    """The run cannot go on (a worker died, a value became NaN): one line, exit code 1."""
 
 
 def positive_ints(text):
@@ -47,7 +55,7 @@ def positive_ints(text):
     return sizes
 
 
-def parse_args(argv=None):
+def build_parser():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.error = lambda message: _usage_exit(message)
@@ -60,6 +68,8 @@ def parse_args(argv=None):
     p.add_argument("--alpha", type=float, default=1.0, help="weight of the BTT term in eq. 8 (0: no BTT)")
     p.add_argument("--sigma", type=float, default=0.1, help="sigma_BTT of eq. 8")
     p.add_argument("--recombine", choices=["linear", "distill"], default="linear")
+    p.add_argument("--ensemble", action="store_true",
+                   help="TD3-Ensemble baseline: the same learners and buffer, no BRP, BTT or recombination")
     p.add_argument("--warmup-steps", type=int, default=10_000, help="uniformly random steps before training")
     p.add_argument("--eval-every", type=int, default=10_000, help="evaluate the center every this many env steps")
     p.add_argument("--eval-episodes", type=int, default=10)
@@ -76,9 +86,31 @@ def parse_args(argv=None):
     p.add_argument("--threads", type=int, default=None, help="torch threads per process (default: cores / workers; 1 is reproducible)")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--out", default="runs", help="folder for run directories")
-    args = p.parse_args(argv)
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue RUN_DIR from its last checkpoint, with its config")
+    p.add_argument("--play", metavar="RUN_DIR", help="run RUN_DIR's center policy without noise and print its returns")
+    p.add_argument("--episodes", type=int, default=10, help="episodes for --play")
+    p.add_argument("--video", metavar="FILE", help="with --play: write a video of the first episode (.gif, or .mp4 with imageio-ffmpeg)")
+    return p
+
+
+# With --resume the run's own config.json decides everything but where and how fast it runs.
+RESUME_OPTIONS = {"--resume", "--workers", "--threads"}
+
+
+def parse_args(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
+    if args.resume:
+        extra = sorted({a.split("=")[0] for a in argv if a.startswith("--")} - RESUME_OPTIONS)
+        if extra:
+            raise UsageError(f"--resume takes its settings from RUN_DIR/config.json; drop {', '.join(extra)}")
+        cfg = load_config(args.resume)
+        keep = {"resume": args.resume, "workers": args.workers, "threads": args.threads}
+        args = build_parser().parse_args([])
+        vars(args).update({k: v for k, v in cfg.items() if k in vars(args)}, **keep)
+        args.hidden = tuple(args.hidden)
     for name in ("n_offspring", "total_steps", "warmup_steps", "eval_every", "eval_episodes", "batch_size",
-                 "buffer_size", "brp_states"):
+                 "buffer_size", "brp_states", "episodes"):
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
     for name in ("brp_max_delta", "btt_max_delta", "alpha", "expl_noise"):
@@ -97,6 +129,8 @@ def parse_args(argv=None):
         raise UsageError(f"--max-episode-steps must be at least 1, got {args.max_episode_steps}")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda was asked for but torch sees no CUDA device; use --device cpu")
+    if args.video and not args.play:
+        raise UsageError("--video goes with --play RUN_DIR")
     return args
 
 
@@ -104,9 +138,18 @@ def _usage_exit(message):
     raise UsageError(f"{message} (see python bel.py --help)")
 
 
-def make_env(env_id, max_episode_steps=None):
+def load_config(run_dir):
+    try:
+        with open(os.path.join(run_dir, "config.json")) as f:
+            return json.load(f)
+    except (OSError, ValueError) as e:
+        raise UsageError(f"{run_dir} is not a run folder with a readable config.json ({e})") from None
+
+
+def make_env(env_id, max_episode_steps=None, **kwargs):
     """gymnasium.make, with one clear error for an unknown env or an action space BEL can't use."""
-    kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = max_episode_steps
     try:
         env = gym.make(env_id, **kwargs)
     except gym.error.Error as e:
@@ -121,7 +164,7 @@ def make_env(env_id, max_episode_steps=None):
     return env
 
 
-def rollout(env, actor, noise_std=0.0, generator=None):
+def rollout(env, actor, noise_std=0.0, generator=None, frames=None):
     """One episode of `actor`, with Gaussian noise of std noise_std * half range clipped to the bounds.
 
     Returns (episode return, length, transitions as ReplayBuffer rows).
@@ -137,6 +180,8 @@ def rollout(env, actor, noise_std=0.0, generator=None):
                 action = torch.clamp(action + noise_std * actor.scale * noise, low, high)
         action = action.cpu().numpy()
         next_obs, reward, terminated, truncated, _ = env.step(action)
+        if frames is not None:
+            frames.append(env.render())
         steps.append((obs, action, reward, next_obs, terminated))
         episode_return += float(reward)
         obs, done = next_obs, terminated or truncated
@@ -155,28 +200,28 @@ def stream_seeds(seed, n_offspring):
     return [int(s) for s in np.random.SeedSequence(seed).generate_state(4 * n_offspring + 4)]
 
 
-def make_learner(args, obs_dim, act_dim, space):
-    return TD3(obs_dim, act_dim, space.low, space.high, args.hidden, lr=args.lr, gamma=args.gamma,
-               tau=args.tau, batch_size=args.batch_size, alpha=args.alpha, sigma=args.sigma, device=args.device)
+def env_rng(env):
+    return env.unwrapped.np_random.bit_generator
 
 
 class Offspring:
     """What offspring i keeps for the whole run, wherever it runs: its TD3 learner (critics
     included), its env and its own random streams, all made from the run seed alone."""
 
-    def __init__(self, args, i):
+    def __init__(self, args, i, buffer):
         init_seed, train_seed, noise_seed, env_seed = stream_seeds(args.seed, args.n_offspring)[4 * i:4 * i + 4]
-        self.index = i
+        self.index, self.buffer, self.expl_noise = i, buffer, args.expl_noise
         self.env = make_env(args.env, args.max_episode_steps)
         self.env.reset(seed=env_seed)
         space = self.env.action_space
         torch.manual_seed(init_seed)
-        self.learner = make_learner(args, self.env.observation_space.shape[0], space.shape[0], space)
+        self.learner = TD3(self.env.observation_space.shape[0], space.shape[0], space.low, space.high, args.hidden,
+                           lr=args.lr, gamma=args.gamma, tau=args.tau, batch_size=args.batch_size,
+                           alpha=args.alpha, sigma=args.sigma, device=args.device)
         self.train_gen = torch.Generator(args.device).manual_seed(train_seed)
         self.noise_gen = torch.Generator().manual_seed(noise_seed)
-        self.expl_noise = args.expl_noise
 
-    def step(self, buffer, job):
+    def step(self, job):
         """One iteration of this offspring: take its new actor if any, train, roll out one episode.
 
         job: {"actor": flat parameters of a new actor or None, "center": the center's or None,
@@ -188,11 +233,28 @@ class Offspring:
             learner.set_actor(vector_to_module(job["actor"], learner.actor))
         center = None if job["center"] is None else vector_to_module(job["center"], learner.actor)
         t = time.perf_counter()
-        stats = learner.train(buffer, job["n_updates"], center, job["btt_target"], self.train_gen)
+        stats = learner.train(self.buffer, job["n_updates"], center, job["btt_target"], self.train_gen)
         stats["train_seconds"] = time.perf_counter() - t
         ret, length, rows = rollout(self.env, learner.actor, self.expl_noise, self.noise_gen)
         actor = parameters_to_vector(learner.actor.parameters()).detach().clone()
         return {"return": ret, "length": length, "rows": rows, "actor": actor, "stats": stats}
+
+    def state(self, _=None):
+        """Everything needed to continue exactly: networks, optimisers, counters, random streams."""
+        L = self.learner
+        nets = ("actor", "actor_target", "critic", "critic_target", "actor_opt", "critic_opt")
+        return {**{k: copy.deepcopy(getattr(L, k).state_dict()) for k in nets}, "n_updates": L.n_updates,
+                "train_gen": self.train_gen.get_state(), "noise_gen": self.noise_gen.get_state(),
+                "env_rng": env_rng(self.env).state}
+
+    def load(self, state):
+        L = self.learner
+        for k in ("actor", "actor_target", "critic", "critic_target", "actor_opt", "critic_opt"):
+            getattr(L, k).load_state_dict(state[k])
+        L.n_updates = state["n_updates"]
+        self.train_gen.set_state(state["train_gen"])
+        self.noise_gen.set_state(state["noise_gen"])
+        env_rng(self.env).state = state["env_rng"]
 
 
 def vector_to_module(vector, like):
@@ -201,57 +263,24 @@ def vector_to_module(vector, like):
     return module
 
 
-def make_run_dir(out, env_id, seed):
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    for k in range(100):
-        path = os.path.join(out, f"{env_id}__bel__seed{seed}__{stamp}" + (f"-{k}" if k else ""))
-        try:
-            os.makedirs(path)
-            return path
-        except FileExistsError:
-            continue
-    raise UsageError(f"could not create a new run folder in {out!r}")
-
-
-def save_atomic(obj, path):
-    """torch.save to a temporary file, then rename: a reader never sees half a file."""
-    tmp = path + ".tmp"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def versions():
-    import mujoco
-    return {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
-            "gymnasium": gym.__version__, "mujoco": mujoco.__version__}
-
-
-def format_time(seconds):
-    seconds = int(seconds)
-    return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
-
-
-class WorkerError(Exception):
-    """A worker process failed; the message names the offspring and the cause."""
-
-
-def worker_main(args, indices, buffer, conn, threads):
-    """A worker process: keeps offspring `indices` for the whole run and steps them on request."""
+def worker_main(args, threads_of, buffer, conn):
+    """A worker process: keeps the offspring in `threads_of` for the whole run and calls their
+    methods on request, each on its number of threads."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
-    torch.set_num_threads(threads)
-    offspring = {i: Offspring(args, i) for i in indices}
+    offspring = {i: Offspring(args, i, buffer) for i in threads_of}
     while True:
         try:
             message = conn.recv()
-        except (EOFError, KeyboardInterrupt):
+        except (EOFError, OSError, KeyboardInterrupt):
             return  # the main process is gone
         if message is None:
             return
-        buffer.size, jobs = message
+        buffer.size, method, calls = message
         results = {}
-        for i, job in jobs.items():
+        for i, arg in calls.items():
+            torch.set_num_threads(threads_of[i])
             try:
-                results[i] = offspring[i].step(buffer, job)
+                results[i] = getattr(offspring[i], method)(arg)
             except Exception as e:
                 conn.send(("error", f"offspring {i} failed in its worker: {type(e).__name__}: {e}"))
                 return
@@ -266,18 +295,23 @@ class WorkerPool:
         ctx = torch.multiprocessing.get_context("spawn")
         buffer.data.share_memory_()
         self.buffer, self.workers = buffer, []
+        # When lambda is not a multiple of the workers, some hold one offspring more. That surplus
+        # offspring comes last in its worker, when the others are done: it gets their cores too.
+        base, n_surplus = divmod(args.n_offspring, n_workers)
+        surplus_threads = max(threads, threads * n_workers // max(n_surplus, 1))
         for w in range(n_workers):
             indices = list(range(w, args.n_offspring, n_workers))
+            threads_of = {i: surplus_threads if k >= base else threads for k, i in enumerate(indices)}
             conn, child_conn = ctx.Pipe()
-            proc = ctx.Process(target=worker_main, args=(args, indices, buffer, child_conn, threads), daemon=True)
+            proc = ctx.Process(target=worker_main, args=(args, threads_of, buffer, child_conn), daemon=True)
             proc.start()
             child_conn.close()
             self.workers.append((proc, conn, indices))
 
-    def step(self, jobs):
-        """Offspring.step for every job, in the workers; results in offspring order."""
+    def call(self, method, args):
+        """Offspring.<method>(args[i]) for every offspring i, in the workers; results in offspring order."""
         for proc, conn, indices in self.workers:
-            conn.send((self.buffer.size, {i: jobs[i] for i in indices}))
+            conn.send((self.buffer.size, method, {i: args[i] for i in indices}))
         results, waiting = {}, {conn: (proc, indices) for proc, conn, indices in self.workers}
         while waiting:
             ready = mp_connection.wait(list(waiting) + [proc.sentinel for proc, _ in waiting.values()])
@@ -291,10 +325,10 @@ class WorkerPool:
                         results.update(payload)
                         del waiting[conn]
                         continue
-                    raise WorkerError(payload or self.death(proc, indices))
+                    raise RunError(payload or self.death(proc, indices))
                 if proc.sentinel in ready:
-                    raise WorkerError(self.death(proc, indices))
-        return [results[i] for i in range(len(jobs))]
+                    raise RunError(self.death(proc, indices))
+        return [results[i] for i in range(len(args))]
 
     @staticmethod
     def death(proc, indices):
@@ -316,12 +350,108 @@ class WorkerPool:
                 proc.join()
 
 
+def make_run_dir(out, env_id, algo, seed):
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    for k in range(100):
+        path = os.path.join(out, f"{env_id}__{algo}__seed{seed}__{stamp}" + (f"-{k}" if k else ""))
+        try:
+            os.makedirs(path)
+            return path
+        except FileExistsError:
+            continue
+    raise UsageError(f"could not create a new run folder in {out!r}")
+
+
+def save_atomic(obj, path):
+    """torch.save to a temporary file, then rename: a reader never sees half a file."""
+    tmp = path + ".tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def versions():
+    import mujoco
+    return {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
+            "gymnasium": gym.__version__, "mujoco": mujoco.__version__}
+
+
+def write_config(run_dir, args, algo, env, **extra):
+    space = env.action_space
+    config = dict(vars(args), algo=algo, obs_dim=env.observation_space.shape[0], act_dim=space.shape[0],
+                  action_low=space.low.tolist(), action_high=space.high.tolist(),
+                  episode_limit=env.spec.max_episode_steps, versions=versions(), **extra)
+    config.pop("resume", None)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(config, f, indent=2)
+
+
+class CsvLog:
+    """A CSV file with one flushed row per call. On resume, rows that `keep` rejects (written after
+    the checkpoint) are dropped, so the finished file equals that of a run done in one go."""
+
+    def __init__(self, path, header, keep=None):
+        rows = []
+        if keep is not None and os.path.exists(path):
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if keep(r)]
+        self.file = open(path, "w", newline="")
+        self.writer = csv.DictWriter(self.file, header)
+        self.writer.writeheader()
+        self.writer.writerows(rows)
+        self.file.flush()
+
+    def write(self, **row):
+        self.writer.writerow(row)
+        self.file.flush()
+
+    def close(self):
+        self.file.close()
+
+
+EVAL_HEADER = ["steps", "generation", "updates", "wall_time", "update_time", "return_mean", "return_std"]
+POPULATION_HEADER = ["generation", "offspring", "brp_target", "brp_divergence", "btt_target",
+                     "trained_divergence", "return"]
+
+
+def format_time(seconds):
+    seconds = int(seconds)
+    return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+def check_finite(results, generation):
+    """Stops the run at the first NaN or infinite loss, parameter or return, naming its offspring."""
+    for i, r in enumerate(results):
+        bad = [k for k, v in r["stats"].items() if not math.isfinite(v)]
+        bad += ["actor parameters"] if not torch.isfinite(r["actor"]).all() else []
+        bad += ["episode return"] if not math.isfinite(r["return"]) else []
+        if bad:
+            raise RunError(f"generation {generation}, offspring {i}: {', '.join(bad)} not finite; "
+                           f"stopped, the last good checkpoint stays")
+
+
+def load_checkpoint(run_dir, args, obs_dim, act_dim):
+    path = os.path.join(run_dir, "checkpoint.pt")
+    try:
+        ckpt = torch.load(path, weights_only=False)
+        loop = ckpt["loop"]
+    except Exception as e:
+        raise UsageError(f"cannot read the checkpoint {path} ({type(e).__name__}); the run cannot be resumed") from None
+    want = {"env": args.env, "obs_dim": obs_dim, "act_dim": act_dim, "hidden": list(args.hidden),
+            "n_offspring": args.n_offspring, "ensemble": args.ensemble}
+    got = {k: ckpt.get("meta", {}).get(k) for k in want}
+    if got != want:
+        diff = ", ".join(f"{k} {got[k]!r} != {want[k]!r}" for k in want if got[k] != want[k])
+        raise UsageError(f"the checkpoint {path} does not match {run_dir}/config.json ({diff})")
+    return ckpt, loop
+
+
 def run(args):
-    """Runs BEL as `args` say; returns the run folder."""
+    """Runs (or with args.resume continues) BEL as `args` say; returns the run folder."""
     n = args.n_offspring
     n_workers = min(args.workers, n)
     threads = args.threads or max(1, (os.cpu_count() or 1) // max(n_workers, 1))
     torch.set_num_threads(threads)
+    algo = "td3-ensemble" if args.ensemble else "bel"
     seeds = stream_seeds(args.seed, n)[4 * n:]
     warmup_env, eval_env = make_env(args.env, args.max_episode_steps), make_env(args.env, args.max_episode_steps)
     warmup_env.reset(seed=seeds[1])
@@ -334,114 +464,206 @@ def run(args):
     # Generation 0: independent random actors and no BTT; until the first tell the center is a random actor.
     torch.manual_seed(seeds[0])
     center = Actor(obs_dim, act_dim, space.low, space.high, args.hidden).to(args.device)
-    offspring, btt_targets = [None] * n, [None] * n
+    # The loop's state: all that a checkpoint holds besides networks, buffer and random streams.
+    loop = SimpleNamespace(env_steps=0, generation=0, updates=0, next_eval=args.eval_every, since_tell=0,
+                           lengths=[], update_time=0.0, wall_time=0.0, last_eval=float("nan"),
+                           offspring=[None] * n, btt_targets=[None] * n, brp_targets=[None] * n,
+                           brp_divergences=[None] * n)
 
-    run_dir = make_run_dir(args.out, args.env, args.seed)
-    config = dict(vars(args), obs_dim=obs_dim, act_dim=act_dim, action_low=space.low.tolist(),
-                  action_high=space.high.tolist(), episode_limit=episode_limit, threads=threads,
-                  versions=versions())
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(config, f, indent=2)
-    eval_file = open(os.path.join(run_dir, "eval.csv"), "w", newline="")
-    eval_csv = csv.writer(eval_file)
-    eval_csv.writerow(["steps", "generation", "updates", "wall_time", "update_time", "return_mean", "return_std"])
-    eval_file.flush()
+    if args.resume:
+        run_dir = args.resume
+        ckpt, saved = load_checkpoint(run_dir, args, obs_dim, act_dim)
+        vars(loop).update(saved)
+        center.load_state_dict(ckpt["center"])
+        buffer.data[:ckpt["buffer"]["size"]] = ckpt["buffer"]["data"]
+        buffer.size, buffer.ptr = ckpt["buffer"]["size"], ckpt["buffer"]["ptr"]
+        main_gen.set_state(ckpt["main_gen"])
+        env_rng(eval_env).state = ckpt["eval_env_rng"]
+    else:
+        run_dir = make_run_dir(args.out, args.env, algo, args.seed)
+        write_config(run_dir, args, algo, eval_env, threads=threads)
+    eval_log = CsvLog(os.path.join(run_dir, "eval.csv"), EVAL_HEADER,
+                      keep=(lambda r: int(r["steps"]) <= loop.env_steps) if args.resume else None)
+    pop_log = CsvLog(os.path.join(run_dir, "population.csv"), POPULATION_HEADER,
+                     keep=(lambda r: int(r["generation"]) < loop.generation) if args.resume else None)
     where = f"{n_workers} worker processes x {threads} threads" if n_workers else f"one process, {threads} threads"
-    print(f"BEL on {args.env}, lambda={n}, {args.total_steps} env steps, {where} -> {run_dir}", flush=True)
+    verb = f"resuming at {loop.env_steps} env steps" if args.resume else "starting"
+    print(f"{algo} on {args.env}, lambda={n}, {args.total_steps} env steps, {where}: {verb} -> {run_dir}", flush=True)
+    start = time.time() - loop.wall_time
 
-    start = time.time()
-    env_steps, generation, updates, next_eval, last_eval = 0, 0, 0, args.eval_every, float("nan")
-    update_time = 0.0  # wall seconds of gradient updates: per iteration, the busiest process's
+    def save_checkpoint(learner_states):
+        loop.wall_time = time.time() - start
+        save_atomic({"meta": {"env": args.env, "obs_dim": obs_dim, "act_dim": act_dim, "hidden": list(args.hidden),
+                              "n_offspring": n, "ensemble": args.ensemble},
+                     "loop": vars(loop), "center": center.state_dict(), "offspring_states": learner_states,
+                     "buffer": {"data": buffer.data[:buffer.size].clone(), "size": buffer.size, "ptr": buffer.ptr},
+                     "main_gen": main_gen.get_state(), "eval_env_rng": env_rng(eval_env).state},
+                    os.path.join(run_dir, "checkpoint.pt"))
 
-    def maybe_evaluate(force=False):
-        nonlocal next_eval, last_eval
-        if env_steps < next_eval and not force:
-            return
+    def evaluate_center():
         mean, std = evaluate(eval_env, center, args.eval_episodes)
-        last_eval = mean
-        eval_csv.writerow([env_steps, generation, updates, f"{time.time() - start:.2f}", f"{update_time:.2f}",
-                           f"{mean:.6f}", f"{std:.6f}"])
-        eval_file.flush()
+        loop.last_eval = mean
+        eval_log.write(steps=loop.env_steps, generation=loop.generation, updates=loop.updates,
+                       wall_time=f"{time.time() - start:.2f}", update_time=f"{loop.update_time:.2f}",
+                       return_mean=f"{mean:.6f}", return_std=f"{std:.6f}")
         save_atomic(center.state_dict(), os.path.join(run_dir, "center.pt"))
-        next_eval = (env_steps // args.eval_every + 1) * args.eval_every
+        loop.next_eval = (loop.env_steps // args.eval_every + 1) * args.eval_every
 
-    # Warm-up: uniformly random actions into the shared buffer.
-    low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
-    lengths, obs, steps = [], warmup_env.reset()[0], []
-    while env_steps < min(args.warmup_steps, args.total_steps):
-        action = (low + (high - low) * torch.rand(act_dim, generator=main_gen)).numpy()
-        next_obs, reward, terminated, truncated, _ = warmup_env.step(action)
-        steps.append((obs, action, reward, next_obs, terminated))
-        env_steps += 1
-        obs = next_obs
-        if terminated or truncated:
-            lengths.append(len(steps) - sum(lengths))
-            obs = warmup_env.reset()[0]
-    buffer.extend(transition_rows(*zip(*steps)))
-    lengths = lengths or [len(steps)]
-    maybe_evaluate(force=env_steps >= args.total_steps)
+    if not args.resume:
+        # Warm-up: uniformly random actions into the shared buffer.
+        low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
+        obs, steps = warmup_env.reset()[0], []
+        while loop.env_steps < min(args.warmup_steps, args.total_steps):
+            action = (low + (high - low) * torch.rand(act_dim, generator=main_gen)).numpy()
+            next_obs, reward, terminated, truncated, _ = warmup_env.step(action)
+            steps.append((obs, action, reward, next_obs, terminated))
+            loop.env_steps += 1
+            obs = next_obs
+            if terminated or truncated:
+                loop.lengths.append(len(steps) - sum(loop.lengths))
+                obs = warmup_env.reset()[0]
+        buffer.extend(transition_rows(*zip(*steps)))
+        loop.lengths = loop.lengths or [len(steps)]
 
-    # The offspring live here (--workers 0) or in worker processes; either way each one runs Offspring.step.
+    # The offspring live here (--workers 0) or in worker processes; either way each one runs Offspring methods.
     pool = WorkerPool(args, n_workers, buffer, threads) if n_workers else None
-    local = None if pool else [Offspring(args, i) for i in range(n)]
-    train_start, train_start_steps, since_tell = time.time(), env_steps, 0
+    local = None if pool else [Offspring(args, i, buffer) for i in range(n)]
+
+    def call(method, per_offspring):
+        return pool.call(method, per_offspring) if pool else [getattr(o, method)(a) for o, a in zip(local, per_offspring)]
+
+    stop = []  # set by the first Ctrl-C: stop at the next safe point, after the current iteration
+
+    def on_sigint(signum, frame):
+        if stop:
+            raise KeyboardInterrupt
+        stop.append(True)
+        print("\nCtrl-C: stopping after this iteration with a checkpoint (Ctrl-C again quits at once)", flush=True)
+
+    previous_handler = signal.signal(signal.SIGINT, on_sigint)
     try:
-        while env_steps < args.total_steps:
+        if args.resume:
+            call("load", ckpt["offspring_states"])
+        elif loop.env_steps >= loop.next_eval or loop.env_steps >= args.total_steps:
+            evaluate_center()
+            save_checkpoint(call("state", [None] * n))
+        train_start, train_start_steps = time.time(), loop.env_steps
+        while loop.env_steps < args.total_steps and not stop:
             # Train, then roll out: every learner takes one gradient step per env step of the whole
             # population (as the authors do), then runs one noisy episode whose return is its fitness.
-            n_updates = round(np.mean(lengths) * n)
-            center_vec = parameters_to_vector(center.parameters()).detach() if generation > 0 else None
-            jobs = [{"actor": offspring[i], "center": center_vec, "btt_target": btt_targets[i],
+            n_updates = round(np.mean(loop.lengths) * n)
+            center_vec = parameters_to_vector(center.parameters()).detach() if loop.generation > 0 else None
+            jobs = [{"actor": loop.offspring[i], "center": center_vec, "btt_target": loop.btt_targets[i],
                      "n_updates": n_updates} for i in range(n)]
-            results = pool.step(jobs) if pool else [o.step(buffer, job) for o, job in zip(local, jobs)]
+            results = call("step", jobs)
+            check_finite(results, loop.generation)
             for r in results:
                 buffer.extend(r["rows"])
             procs = max(n_workers, 1)
-            update_time += max(sum(r["stats"]["train_seconds"] for r in results[w::procs]) for w in range(procs))
-            returns, lengths = [r["return"] for r in results], [r["length"] for r in results]
-            env_steps += sum(lengths)
-            updates += n_updates
-            since_tell += n_updates
-            offspring = [None] * n
+            loop.update_time += max(sum(r["stats"]["train_seconds"] for r in results[w::procs]) for w in range(procs))
+            returns, loop.lengths = [r["return"] for r in results], [r["length"] for r in results]
+            loop.env_steps += sum(loop.lengths)
+            loop.updates += n_updates
+            loop.since_tell += n_updates
+            loop.offspring = [None] * n
+            actors = [vector_to_module(r["actor"], center) for r in results]
 
-            # Tell, then ask: a new generation once lambda full episodes' worth of updates is done.
-            if since_tell >= n * episode_limit:
-                actors = [vector_to_module(r["actor"], center) for r in results]
+            if args.ensemble:
+                # TD3-Ensemble: no selection; the policy evaluated is the offspring with the best fitness.
+                center = actors[int(np.argmax(returns))]
+            elif loop.since_tell >= n * episode_limit:
+                # Tell, then ask: a new generation once lambda full episodes' worth of updates is done.
+                states = buffer.sample(args.brp_states, main_gen)[0]
+                with torch.no_grad():
+                    trained = [divergence(a(states), center(states)).item() for a in actors]
+                for i in range(n):
+                    pop_log.write(generation=loop.generation, offspring=i, brp_target=loop.brp_targets[i],
+                                  brp_divergence=loop.brp_divergences[i], btt_target=loop.btt_targets[i],
+                                  trained_divergence=trained[i] if loop.generation > 0 else None, **{"return": returns[i]})
                 if args.recombine == "linear":
                     center = recombine(actors, returns)
                 else:
                     center = distill(center, actors, returns, buffer.sample(10_000, main_gen)[0], generator=main_gen)
-                states = buffer.sample(args.brp_states, main_gen)[0]
-                children, _ = brp(center, states, n, args.brp_max_delta, generator=main_gen)
-                offspring = [parameters_to_vector(c.parameters()).detach() for c in children]
-                btt_targets = stratified_targets(n, args.btt_max_delta, main_gen)
-                generation += 1
-                since_tell = 0
+                children, loop.brp_targets = brp(center, states, n, args.brp_max_delta, generator=main_gen)
+                with torch.no_grad():
+                    loop.brp_divergences = [divergence(c(states), center(states)).item() for c in children]
+                loop.offspring = [parameters_to_vector(c.parameters()).detach() for c in children]
+                loop.btt_targets = stratified_targets(n, args.btt_max_delta, main_gen)
+                loop.generation += 1
+                loop.since_tell = 0
 
-            maybe_evaluate(force=env_steps >= args.total_steps)
-            rate = (env_steps - train_start_steps) / max(time.time() - train_start, 1e-9)
-            print(f"steps {env_steps}/{args.total_steps} ({min(100, 100 * env_steps / args.total_steps):5.1f}%) | "
-                  f"gen {generation} | best fitness {max(returns):.1f} | eval {last_eval:.1f} | "
-                  f"{rate:.1f} steps/s | ETA {format_time(max(args.total_steps - env_steps, 0) / rate)}", flush=True)
+            evaluated = loop.env_steps >= loop.next_eval or loop.env_steps >= args.total_steps
+            if evaluated:
+                evaluate_center()
+            if evaluated or stop:
+                save_checkpoint(call("state", [None] * n))
+            rate = (loop.env_steps - train_start_steps) / max(time.time() - train_start, 1e-9)
+            print(f"steps {loop.env_steps}/{args.total_steps} ({min(100, 100 * loop.env_steps / args.total_steps):5.1f}%) | "
+                  f"gen {loop.generation} | best fitness {max(returns):.1f} | eval {loop.last_eval:.1f} | "
+                  f"{rate:.1f} steps/s | ETA {format_time(max(args.total_steps - loop.env_steps, 0) / rate)}", flush=True)
     finally:
+        signal.signal(signal.SIGINT, previous_handler)
         if pool:
             pool.close()
-        eval_file.close()
-    print(f"done in {format_time(time.time() - start)}: {run_dir}", flush=True)
+        eval_log.close()
+        pop_log.close()
+    if stop:
+        print(f"stopped at {loop.env_steps} env steps with a checkpoint; continue with:\n"
+              f"    python bel.py --resume {run_dir}", flush=True)
+    else:
+        print(f"done in {format_time(time.time() - start)}: {run_dir}", flush=True)
     return run_dir
+
+
+def play(args):
+    """--play: the run's center policy, without noise, for --episodes episodes; --video FILE records the first."""
+    cfg = load_config(args.play)
+    env_kwargs = {"render_mode": "rgb_array"} if args.video else {}
+    env = make_env(cfg["env"], cfg.get("max_episode_steps"), **env_kwargs)
+    actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
+    path = os.path.join(args.play, "center.pt")
+    try:
+        actor.load_state_dict(torch.load(path))
+    except Exception as e:
+        raise UsageError(f"cannot load the center policy {path} ({type(e).__name__}: {e})") from None
+    env.reset(seed=args.seed)
+    frames = [] if args.video else None
+    if args.video:
+        try:
+            import imageio
+            frames.append(env.render())
+        except Exception as e:
+            raise UsageError(f"MuJoCo cannot render offscreen here ({type(e).__name__}: {e}); "
+                             "set MUJOCO_GL=egl or MUJOCO_GL=osmesa where that backend is installed") from None
+    returns = []
+    for k in range(args.episodes):
+        ret = rollout(env, actor, frames=frames if k == 0 else None)[0]
+        returns.append(ret)
+        print(f"episode {k + 1}: return {ret:.1f}", flush=True)
+    print(f"{cfg['env']}, center of {args.play}: {np.mean(returns):.1f} +- {np.std(returns):.1f} over {len(returns)} episodes")
+    if args.video:
+        fps = env.metadata.get("render_fps", 30)
+        try:
+            imageio.mimsave(args.video, frames, **({"duration": 1000 / fps} if args.video.endswith(".gif") else {"fps": fps}))
+        except Exception as e:
+            raise UsageError(f"cannot write {args.video} ({type(e).__name__}: {e}); a .gif needs only pillow, "
+                             ".mp4 needs pip install imageio-ffmpeg") from None
+        print(f"wrote {args.video} ({len(frames)} frames)")
 
 
 def main(argv=None):
     try:
-        run(parse_args(argv))
+        args = parse_args(argv)
+        play(args) if args.play else run(args)
     except UsageError as e:
         print(f"bel.py: error: {e}", file=sys.stderr)
         sys.exit(2)
-    except WorkerError as e:
+    except RunError as e:
         print(f"bel.py: error: {e}", file=sys.stderr)
         sys.exit(1)
     except KeyboardInterrupt:
-        print("bel.py: interrupted; every file written so far is complete", file=sys.stderr)
+        print("bel.py: interrupted; every file written so far is complete, the last checkpoint included",
+              file=sys.stderr)
         sys.exit(130)
 
 

@@ -159,11 +159,11 @@ def bench_throughput(rows, hidden, batch, n_updates, workers, threads):
     buffer = ReplayBuffer(OBS, ACT, len(rows))
     buffer.extend(rows)
     pool = bel.WorkerPool(args, workers, buffer, threads) if workers else None
-    local = None if pool else [bel.Offspring(args, i) for i in range(args.n_offspring)]
+    local = None if pool else [bel.Offspring(args, i, buffer) for i in range(args.n_offspring)]
     try:
         def generation(k):
             jobs = [{"actor": None, "center": None, "btt_target": None, "n_updates": k}] * args.n_offspring
-            return pool.step(jobs) if pool else [o.step(buffer, job) for o, job in zip(local, jobs)]
+            return pool.call("step", jobs) if pool else [o.step(job) for o, job in zip(local, jobs)]
         generation(5)  # start-up: process spawn, first allocations
         t = time.perf_counter()
         generation(n_updates)

@@ -90,11 +90,13 @@ def test_same_seed_same_run(first_run, tmp_path):
     assert [r["return_mean"] for r in read_eval(other)] != [r["return_mean"] for r in read_eval(first_run)]
 
 
-def test_workers_give_the_sequential_run(first_run, tmp_path):
-    """--workers 2 (each offspring with its own streams) gives the --workers 0 run: same returns, same center."""
-    parallel = tiny_run(tmp_path, "--workers", "2")
-    assert [r["return_mean"] for r in read_eval(parallel)] == [r["return_mean"] for r in read_eval(first_run)]
-    a, _ = load_center(first_run)
+def test_workers_give_the_sequential_run(tmp_path):
+    """--workers 2 gives the --workers 0 run: same returns, same center (to 1e-6). lambda = 3, so one
+    worker holds two offspring and runs its surplus one on both threads."""
+    sequential = tiny_run(tmp_path, "--n-offspring", "3")
+    parallel = tiny_run(tmp_path, "--n-offspring", "3", "--workers", "2")
+    assert [r["return_mean"] for r in read_eval(parallel)] == [r["return_mean"] for r in read_eval(sequential)]
+    a, _ = load_center(sequential)
     b, _ = load_center(parallel)
     for p, q in zip(a.parameters(), b.parameters()):
         assert torch.allclose(p, q, atol=1e-6, rtol=0)
@@ -187,12 +189,16 @@ def test_failing_worker_ends_the_run(tmp_path):
 
 
 def test_ctrl_c_stops_every_process(tmp_path):
-    """SIGINT to the main process stops it and its workers."""
+    """Ctrl-C stops the main process and its workers at the next safe point, with a checkpoint and
+    the command that resumes, exit code 0."""
     proc = start_parallel_run(tmp_path)
     kids = wait_for_workers(proc)
     time.sleep(1)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=30)
-    assert "Traceback" not in err
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and "Traceback" not in err
+    run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
+    assert f"python bel.py --resume {run_dir}" in out
+    assert os.path.exists(os.path.join(run_dir, "checkpoint.pt"))
     time.sleep(1)
     assert not any(os.path.exists(f"/proc/{k}") and open(f"/proc/{k}/stat").read().split()[2] != "Z" for k in kids)

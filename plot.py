@@ -1,0 +1,130 @@
+"""Plots and tables from run folders: learning curves (like Figure 4), final and best returns
+(like Appendix Table 1) and BTT's diversity picture (Appendix Figure 1(b)).
+
+    python plot.py runs/* [--out results]
+
+Runs are grouped by env and algorithm (config.json); curves are mean +- std over seeds. The
+markdown table needs nothing beyond numpy; the PNGs need matplotlib (pip install matplotlib).
+"""
+import argparse
+import csv
+import json
+import os
+import sys
+from collections import defaultdict
+
+import numpy as np
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def load_run(path):
+    """A run folder as a dict: env, algo, seed, eval grid steps and returns, population rows."""
+    try:
+        with open(os.path.join(path, "config.json")) as f:
+            cfg = json.load(f)
+        rows = read_csv(os.path.join(path, "eval.csv"))
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"plot.py: error: {path} is not a complete run folder ({e})")
+    pop_path = os.path.join(path, "population.csv")
+    # Evaluations happen when a multiple of eval_every is crossed; label each by that multiple.
+    every = cfg["eval_every"]
+    steps = np.array([int(r["steps"]) // every * every for r in rows])
+    return {"path": path, "env": cfg["env"], "algo": cfg.get("algo", "bel"), "seed": cfg["seed"],
+            "steps": steps, "returns": np.array([float(r["return_mean"]) for r in rows]),
+            "population": read_csv(pop_path) if os.path.exists(pop_path) else []}
+
+
+def group_runs(runs):
+    groups = defaultdict(list)
+    for run in runs:
+        groups[(run["env"], run["algo"])].append(run)
+    return dict(sorted(groups.items()))
+
+
+def curve(runs):
+    """Steps evaluated in every seed, with the mean and std of the return over seeds."""
+    common = sorted(set.intersection(*(set(r["steps"].tolist()) for r in runs)))
+    values = np.array([[r["returns"][r["steps"] == s][-1] for s in common] for r in runs])
+    return np.array(common), values.mean(0), values.std(0)
+
+
+def table(groups):
+    """Markdown: final (last evaluation) and best returns per group, mean +- std over seeds."""
+    lines = ["| env | algorithm | seeds | env steps | final return | best return |", "|---|---|---|---|---|---|"]
+    for (env, algo), runs in groups.items():
+        final = np.array([r["returns"][-1] for r in runs])
+        best = np.array([r["returns"].max() for r in runs])
+        steps = min(int(r["steps"][-1]) for r in runs)
+        lines.append(f"| {env} | {algo} | {len(runs)} | {steps} | {final.mean():.1f} ± {final.std():.1f} | "
+                     f"{best.mean():.1f} ± {best.std():.1f} |")
+    return "\n".join(lines)
+
+
+def plot_curves(plt, groups, path):
+    envs = sorted({env for env, _ in groups})
+    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.6), squeeze=False)
+    for ax, env in zip(axes[0], envs):
+        for (e, algo), runs in groups.items():
+            if e != env:
+                continue
+            steps, mean, std = curve(runs)
+            ax.plot(steps, mean, label=f"{algo} ({len(runs)} seeds)")
+            ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
+        ax.set(title=env, xlabel="env steps (all offspring and warm-up)", ylabel="evaluation return")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def plot_diversity(plt, runs, path):
+    """Achieved against target divergence, per offspring and generation: BRP after perturbation,
+    BTT after training. Points on the diagonal mean the population is spread as targeted."""
+    rows = [row for run in runs for row in run["population"] if row["btt_target"] not in ("", "nan")]
+    if not rows:
+        return False
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8))
+    for ax, (target, achieved, title) in zip(axes, [("brp_target", "brp_divergence", "BRP (eq. 6, Algorithm 1)"),
+                                                    ("btt_target", "trained_divergence", "BTT (eq. 8) after training")]):
+        x = np.array([float(r[target]) for r in rows])
+        y = np.array([float(r[achieved]) for r in rows])
+        ax.scatter(x, y, s=8, alpha=0.5)
+        top = max(x.max(), y.max(), 1e-3)
+        ax.plot([0, top], [0, top], "k--", lw=1, label="achieved = target")
+        ax.set(title=title, xlabel="target divergence", ylabel="achieved divergence (eq. 7)")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return True
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("runs", nargs="+", help="run folders written by bel.py or td3.py")
+    p.add_argument("--out", default="results", help="folder for results.md and the PNGs")
+    args = p.parse_args(argv)
+    runs = [load_run(path) for path in args.runs]
+    groups = group_runs(runs)
+    os.makedirs(args.out, exist_ok=True)
+    text = table(groups)
+    with open(os.path.join(args.out, "results.md"), "w") as f:
+        f.write(text + "\n")
+    print(text)
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("plot.py: error: matplotlib is not installed, so no PNGs were drawn (results.md was written); "
+              "pip install matplotlib", file=sys.stderr)
+        sys.exit(1)
+    plot_curves(plt, groups, os.path.join(args.out, "learning_curves.png"))
+    drew = plot_diversity(plt, [r for r in runs if r["algo"] == "bel"], os.path.join(args.out, "diversity.png"))
+    print(f"wrote {args.out}/results.md, learning_curves.png" + (", diversity.png" if drew else ""))
+
+
+if __name__ == "__main__":
+    main()
