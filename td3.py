@@ -179,3 +179,94 @@ class TD3:
         if btt:
             stats["divergence"] = means[2]
         return stats
+
+
+def main(argv=None):
+    """python td3.py --env HalfCheetah-v4: the TD3 baseline with Fujimoto's published defaults.
+
+    Writes the same run folder as bel.py (config.json, eval.csv, center.pt: the evaluated actor).
+    """
+    import argparse
+    import os
+    import sys
+    import time
+
+    import bel  # the run plumbing (env checks, evaluation, files); bel imports this module's classes
+
+    p = argparse.ArgumentParser(description="TD3 baseline (Fujimoto et al. 2018, published defaults)",
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.error = bel._usage_exit
+    p.add_argument("--env", default="HalfCheetah-v4")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--total-steps", type=int, default=1_000_000)
+    p.add_argument("--start-steps", type=int, default=25_000, help="uniformly random steps before training")
+    p.add_argument("--eval-every", type=int, default=10_000)
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--expl-noise", type=float, default=0.1, help="exploration noise std, in half action ranges")
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--hidden", type=bel.positive_ints, default=(256, 256))
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--policy-delay", type=int, default=2)
+    p.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--out", default="runs")
+    try:
+        args = p.parse_args(argv)
+        for name in ("total_steps", "eval_every", "eval_episodes", "batch_size", "policy_delay"):
+            if getattr(args, name) < 1:
+                raise bel.UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+        if args.start_steps < 1 or args.expl_noise < 0 or args.lr <= 0:
+            raise bel.UsageError("--start-steps must be >= 1, --expl-noise >= 0 and --lr > 0")
+        env, eval_env = (bel.make_env(args.env, args.max_episode_steps) for _ in range(2))
+    except bel.UsageError as e:
+        print(f"td3.py: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    env_seed, eval_seed, init_seed, train_seed = bel.stream_seeds(args.seed, 0)
+    torch.manual_seed(init_seed)
+    gen = torch.Generator().manual_seed(train_seed)  # random start actions, exploration, minibatches
+    space = env.action_space
+    obs_dim, act_dim = env.observation_space.shape[0], space.shape[0]
+    agent = TD3(obs_dim, act_dim, space.low, space.high, args.hidden, lr=args.lr, policy_delay=args.policy_delay,
+                batch_size=args.batch_size)
+    buffer = ReplayBuffer(obs_dim, act_dim, min(args.total_steps, 1_000_000))
+    run_dir = bel.make_run_dir(args.out, args.env, "td3", args.seed)
+    bel.write_config(run_dir, args, "td3", env, threads=torch.get_num_threads())
+    log = bel.CsvLog(os.path.join(run_dir, "eval.csv"), bel.EVAL_HEADER)
+    print(f"td3 on {args.env}, {args.total_steps} env steps -> {run_dir}", flush=True)
+
+    low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
+    obs, _ = env.reset(seed=env_seed)
+    eval_env.reset(seed=eval_seed)
+    start, train_seconds = time.time(), 0.0
+    for t in range(args.total_steps):
+        if t < args.start_steps:
+            action = low + (high - low) * torch.rand(act_dim, generator=gen)
+        else:
+            with torch.no_grad():
+                action = agent.actor(torch.as_tensor(obs, dtype=torch.float32))
+            noise = torch.randn(act_dim, generator=gen) * args.expl_noise * agent.actor.scale
+            action = torch.clamp(action + noise, low, high)
+        next_obs, reward, terminated, truncated, _ = env.step(action.numpy())
+        buffer.add(obs, action, reward, next_obs, terminated)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+        if t >= args.start_steps:
+            t0 = time.perf_counter()
+            agent.train(buffer, 1, generator=gen)
+            train_seconds += time.perf_counter() - t0
+        if (t + 1) % args.eval_every == 0 or t + 1 == args.total_steps:
+            mean, std = bel.evaluate(eval_env, agent.actor, args.eval_episodes)
+            log.write(steps=t + 1, generation=0, updates=agent.n_updates, wall_time=f"{time.time() - start:.2f}",
+                      update_time=f"{train_seconds:.2f}", return_mean=f"{mean:.6f}", return_std=f"{std:.6f}")
+            bel.save_atomic(agent.actor.state_dict(), os.path.join(run_dir, "center.pt"))
+            rate = (t + 1) / (time.time() - start)
+            print(f"steps {t + 1}/{args.total_steps} ({100 * (t + 1) / args.total_steps:5.1f}%) | eval {mean:.1f} | "
+                  f"{rate:.1f} steps/s | ETA {bel.format_time((args.total_steps - t - 1) / rate)}", flush=True)
+    log.close()
+    print(f"done in {bel.format_time(time.time() - start)}: {run_dir}", flush=True)
+    return run_dir
+
+
+if __name__ == "__main__":
+    main()
