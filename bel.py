@@ -263,11 +263,10 @@ def vector_to_module(vector, like):
     return module
 
 
-def worker_main(args, threads_of, buffer, conn):
-    """A worker process: keeps the offspring in `threads_of` for the whole run and calls their
-    methods on request, each on its number of threads."""
+def worker_main(args, indices, buffer, conn):
+    """A worker process: keeps offspring `indices` for the whole run and calls their methods on request."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
-    offspring = {i: Offspring(args, i, buffer) for i in threads_of}
+    offspring = {i: Offspring(args, i, buffer) for i in indices}
     while True:
         try:
             message = conn.recv()
@@ -275,10 +274,10 @@ def worker_main(args, threads_of, buffer, conn):
             return  # the main process is gone
         if message is None:
             return
-        buffer.size, method, calls = message
+        buffer.size, method, threads, calls = message
+        torch.set_num_threads(threads)
         results = {}
         for i, arg in calls.items():
-            torch.set_num_threads(threads_of[i])
             try:
                 results[i] = getattr(offspring[i], method)(arg)
             except Exception as e:
@@ -295,24 +294,35 @@ class WorkerPool:
         ctx = torch.multiprocessing.get_context("spawn")
         buffer.data.share_memory_()
         self.buffer, self.workers = buffer, []
-        # When lambda is not a multiple of the workers, some hold one offspring more. That surplus
-        # offspring comes last in its worker, when the others are done: it gets their cores too.
-        base, n_surplus = divmod(args.n_offspring, n_workers)
-        surplus_threads = max(threads, threads * n_workers // max(n_surplus, 1))
         for w in range(n_workers):
             indices = list(range(w, args.n_offspring, n_workers))
-            threads_of = {i: surplus_threads if k >= base else threads for k, i in enumerate(indices)}
             conn, child_conn = ctx.Pipe()
-            proc = ctx.Process(target=worker_main, args=(args, threads_of, buffer, child_conn), daemon=True)
+            proc = ctx.Process(target=worker_main, args=(args, indices, buffer, child_conn), daemon=True)
             proc.start()
             child_conn.close()
             self.workers.append((proc, conn, indices))
+        # When lambda is not a multiple of N, the first lambda % N workers hold one offspring more.
+        # Those run in a second round, when the other workers are idle, on their threads too.
+        base, extra = divmod(args.n_offspring, n_workers)
+        self.rounds = [(threads, [idx[:base] for _, _, idx in self.workers])]
+        if extra:
+            self.rounds.append((threads * n_workers // extra, [idx[base:] for _, _, idx in self.workers]))
 
     def call(self, method, args):
         """Offspring.<method>(args[i]) for every offspring i, in the workers; results in offspring order."""
-        for proc, conn, indices in self.workers:
-            conn.send((self.buffer.size, method, {i: args[i] for i in indices}))
-        results, waiting = {}, {conn: (proc, indices) for proc, conn, indices in self.workers}
+        results = {}
+        for threads, round_indices in self.rounds:
+            waiting = {}
+            for (proc, conn, _), indices in zip(self.workers, round_indices):
+                if indices:
+                    conn.send((self.buffer.size, method, threads, {i: args[i] for i in indices}))
+                    waiting[conn] = (proc, indices)
+            results.update(self.collect(waiting))
+        return [results[i] for i in range(len(args))]
+
+    def collect(self, waiting):
+        """Each waiting worker's results; a worker's error or death ends the run."""
+        results = {}
         while waiting:
             ready = mp_connection.wait(list(waiting) + [proc.sentinel for proc, _ in waiting.values()])
             for conn, (proc, indices) in list(waiting.items()):
@@ -328,7 +338,7 @@ class WorkerPool:
                     raise RunError(payload or self.death(proc, indices))
                 if proc.sentinel in ready:
                     raise RunError(self.death(proc, indices))
-        return [results[i] for i in range(len(args))]
+        return results
 
     @staticmethod
     def death(proc, indices):
