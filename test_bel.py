@@ -202,3 +202,180 @@ def test_ctrl_c_stops_every_process(tmp_path):
     assert os.path.exists(os.path.join(run_dir, "checkpoint.pt"))
     time.sleep(1)
     assert not any(os.path.exists(f"/proc/{k}") and open(f"/proc/{k}/stat").read().split()[2] != "Z" for k in kids)
+
+
+# ------------------------------------------------------------------------------------------------
+# Checkpoints, resume, NaN stop, baselines, play, plot
+# ------------------------------------------------------------------------------------------------
+
+TIMING = {"wall_time", "update_time"}
+
+
+def read_rows(run_dir, name, drop=TIMING):
+    with open(os.path.join(run_dir, name)) as f:
+        return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
+
+
+def test_resume_after_kill_equals_the_run_in_one_go(tmp_path):
+    """kill -9 between checkpoints, then --resume: eval.csv, population.csv and the center equal
+    those of the uninterrupted run (timing columns aside); rows written after the checkpoint are replaced."""
+    whole = tiny_run(tmp_path / "whole", "--total-steps", "2400")
+    argv = TINY + ["--total-steps", "2400", "--out", str(tmp_path / "killed")]
+    proc = subprocess.Popen([sys.executable, "bel.py", *argv], cwd=HERE, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    for line in proc.stdout:  # each progress line follows that iteration's checkpoint
+        if line.startswith("steps 1200/"):
+            proc.kill()
+            break
+    proc.wait()
+    run_dir = str(tmp_path / "killed" / os.listdir(tmp_path / "killed")[0])
+    assert int(read_rows(run_dir, "eval.csv")[-1]["steps"]) < 2400
+    with open(os.path.join(run_dir, "eval.csv"), "a") as f:  # as if killed between a row and its checkpoint
+        f.write("99999,9,9,0,0,123.0,0.0\n")
+    with open(os.path.join(run_dir, "population.csv"), "a") as f:
+        f.write("99,0,0.1,0.1,0.1,0.1,123.0\n")
+    resumed = subprocess.run([sys.executable, "bel.py", "--resume", run_dir], cwd=HERE, capture_output=True,
+                             text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming at 1200 env steps" in resumed.stdout
+    for name in ("eval.csv", "population.csv"):
+        assert read_rows(run_dir, name) == read_rows(whole, name)
+    a, _ = load_center(whole)
+    b, _ = load_center(run_dir)
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
+
+
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+    """A save that dies half-way leaves the previous complete checkpoint in place."""
+    path = str(tmp_path / "checkpoint.pt")
+    bel.save_atomic({"step": 1, "x": torch.arange(5)}, path)
+
+    def dies_half_way(obj, f):
+        with open(f, "wb") as out:
+            out.write(b"PK\x03\x04 half a zip")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torch, "save", dies_half_way)
+    with pytest.raises(KeyboardInterrupt):
+        bel.save_atomic({"step": 2}, path)
+    monkeypatch.undo()
+    loaded = torch.load(path, weights_only=False)
+    assert loaded["step"] == 1 and torch.equal(loaded["x"], torch.arange(5))
+
+
+@pytest.fixture(scope="module")
+def checkpointed_runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ckpt")
+    short = ["--total-steps", "800"]
+    return tiny_run(root / "a", *short), tiny_run(root / "b", *short, "--hidden", "8,8")
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("missing", "cannot read the checkpoint"),
+    ("truncated", "cannot read the checkpoint"),
+    ("other sizes", "does not match"),
+])
+def test_bad_checkpoint_is_one_line_and_exit_2(checkpointed_runs, damage, message, tmp_path, capsys):
+    """A missing, partial or mismatched checkpoint: one clear line, exit code 2."""
+    import shutil
+    run_dir = str(tmp_path / "run")
+    shutil.copytree(checkpointed_runs[0], run_dir)
+    ckpt = os.path.join(run_dir, "checkpoint.pt")
+    if damage == "missing":
+        os.remove(ckpt)
+    elif damage == "truncated":
+        data = open(ckpt, "rb").read()
+        open(ckpt, "wb").write(data[:len(data) // 2])
+    else:
+        shutil.copy(os.path.join(checkpointed_runs[1], "checkpoint.pt"), ckpt)
+    with pytest.raises(SystemExit) as exit_info:
+        bel.main(["--resume", run_dir])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and len(err) == 1 and message in err[0]
+
+
+def test_resume_refuses_other_settings(checkpointed_runs, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        bel.main(["--resume", checkpointed_runs[0], "--alpha", "0"])
+    assert exit_info.value.code == 2 and "--alpha" in capsys.readouterr().err
+
+
+def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
+    """An exploding learning rate makes a loss infinite or NaN: the run stops naming generation and
+    offspring, exit code 1, and the checkpoint written at the first evaluation is intact."""
+    with pytest.raises(SystemExit) as exit_info:
+        bel.main(TINY + ["--lr", "1e30", "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 1 and len(err) == 1
+    assert re.search(r"generation 0, offspring \d: .*not finite", err[0])
+    run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
+    ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+    assert ckpt["loop"]["env_steps"] == 400
+    for state in ckpt["offspring_states"]:
+        assert all(torch.isfinite(v).all() for v in state["critic"].values())
+
+
+def test_population_csv_records_brp_and_btt(first_run):
+    """One row per offspring and generation; BRP's achieved divergence is within eps of its target,
+    and every target lies in [0, Delta_max]."""
+    rows = read_rows(first_run, "population.csv")
+    gens = sorted({int(r["generation"]) for r in rows})
+    assert gens == list(range(len(gens))) and len(rows) == 2 * len(gens) and len(gens) >= 2
+    for r in rows:
+        if r["btt_target"]:
+            assert 0 <= float(r["btt_target"]) <= 1.0 and 0 <= float(r["brp_target"]) <= 0.1
+            assert abs(float(r["brp_divergence"]) - float(r["brp_target"])) <= 5e-3
+            assert float(r["trained_divergence"]) >= 0
+    assert [r["btt_target"] for r in rows if r["generation"] == "0"] == ["", ""]
+
+
+def test_td3_baseline_end_to_end(tmp_path):
+    """python td3.py writes the same eval.csv format, one row per --eval-every steps, and a loadable actor."""
+    import td3
+    run_dir = td3.main(["--total-steps", "1500", "--start-steps", "500", "--eval-every", "500", "--eval-episodes", "1",
+                        "--hidden", "16,16", "--batch-size", "16", "--max-episode-steps", "200", "--threads", "1",
+                        "--out", str(tmp_path)])
+    assert "__td3__" in run_dir
+    rows = read_eval(run_dir)
+    assert list(rows[0]) == bel.EVAL_HEADER and [int(r["steps"]) for r in rows] == [500, 1000, 1500]
+    # policy delay 2: one actor step per two critic steps, updates counted per critic step from step 500
+    assert int(rows[-1]["updates"]) == 1000
+    actor, cfg = load_center(run_dir)
+    assert cfg["lr"] == 3e-4 and cfg["policy_delay"] == 2 and cfg["algo"] == "td3"
+
+
+def test_ensemble_end_to_end(tmp_path):
+    """--ensemble: the same learners and buffer, no generations, no population rows."""
+    run_dir = tiny_run(tmp_path, "--ensemble")
+    assert "__td3-ensemble__" in run_dir
+    rows = read_eval(run_dir)
+    assert {r["generation"] for r in rows} == {"0"} and int(rows[-1]["steps"]) >= 1400
+    assert read_rows(run_dir, "population.csv") == []
+
+
+def test_play_prints_the_center_returns(first_run, capsys):
+    bel.main(["--play", first_run, "--episodes", "2"])
+    out = capsys.readouterr().out
+    assert out.count("episode ") == 2 and "over 2 episodes" in out
+
+
+def test_plot_groups_runs_and_tables_final_and_best(first_run, tmp_path):
+    """plot.py: one table row per (env, algorithm) with final and best returns as mean +- std over
+    seeds, computed here by hand from eval.csv; PNGs when matplotlib is there, else a clear message."""
+    import plot
+    seed1 = tiny_run(tmp_path, "--seed", "1")
+    out = tmp_path / "plots"
+    try:
+        plot.main([first_run, seed1, "--out", str(out)])
+        has_mpl = True
+    except SystemExit as e:
+        assert e.code == 1
+        has_mpl = False
+    table = (out / "results.md").read_text().splitlines()
+    assert len(table) == 3 and "| HalfCheetah-v4 | bel | 2 |" in table[2]
+    runs = [[float(r["return_mean"]) for r in read_eval(d)] for d in (first_run, seed1)]
+    final, best = np.array([r[-1] for r in runs]), np.array([max(r) for r in runs])
+    assert f"{final.mean():.1f} ± {final.std():.1f}" in table[2]
+    assert f"{best.mean():.1f} ± {best.std():.1f}" in table[2]
+    assert (out / "learning_curves.png").exists() == has_mpl
+    assert (out / "diversity.png").exists() == has_mpl
