@@ -18,10 +18,12 @@ import copy
 import csv
 import json
 import math
+import multiprocessing
 import os
 import platform
 import signal
 import sys
+import threading
 import time
 from multiprocessing import connection as mp_connection
 from types import SimpleNamespace
@@ -266,6 +268,9 @@ def vector_to_module(vector, like):
 def worker_main(args, indices, buffer, conn):
     """A worker process: keeps offspring `indices` for the whole run and calls their methods on request."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
+    # If the main process dies (even by kill -9), exit at once rather than finish a long training call.
+    parent = multiprocessing.parent_process()
+    threading.Thread(target=lambda: (mp_connection.wait([parent.sentinel]), os._exit(1)), daemon=True).start()
     offspring = {i: Offspring(args, i, buffer) for i in indices}
     while True:
         try:
@@ -628,6 +633,8 @@ def run(args):
 def play(args):
     """--play: the run's center policy, without noise, for --episodes episodes; --video FILE records the first."""
     cfg = load_config(args.play)
+    if args.video and "mujoco" not in sys.modules:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; glfw needs a display
     env_kwargs = {"render_mode": "rgb_array"} if args.video else {}
     env = make_env(cfg["env"], cfg.get("max_episode_steps"), **env_kwargs)
     actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
@@ -641,7 +648,7 @@ def play(args):
     if args.video:
         try:
             import imageio
-            frames.append(env.render())
+            env.render()
         except Exception as e:
             raise UsageError(f"MuJoCo cannot render offscreen here ({type(e).__name__}: {e}); "
                              "set MUJOCO_GL=egl or MUJOCO_GL=osmesa where that backend is installed") from None

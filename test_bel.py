@@ -1,6 +1,19 @@
-"""End-to-end tests of bel.py: the loop, its files, reproducibility, workers, bad input."""
+"""Tests of BEL (Chen & He, CoRL 2022), each property of the paper against an independent computation.
+
+Components (brute force, hand formulas, closed forms):
+brp.py        eq. 5 (sensitivity), eq. 6/7 and Algorithm 1 (perturb, brp)      section 4.2
+btt.py        eq. 8 (behaviour potential well)                                 section 4.3
+recombine.py  rank weights, linear recombination, eq. 9 distillation           sections 4.1, 5.2
+td3.py        TD3 critic target, replay buffer, twin critic                    section 3.2
+delayed_env   DelayedHalfCheetah: reward released every 20 steps               section 5.2
+
+End to end (bel.py, td3.py, plot.py, bench.py): run files, reproducibility, workers equal to the
+sequential loop, dying workers, checkpoints and exact resume, bad input.
+"""
+import copy
 import csv
 import json
+import math
 import multiprocessing
 import os
 import re
@@ -13,16 +26,777 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from torch import nn
+from torch.nn.utils import parameters_to_vector
 
 import bel
+import brp
+import btt
+import delayed_env
+import recombine
+import td3
 from td3 import Actor
+
+
+# ----------------------------------------------------------------------------------------------
+# Helpers (independent reference computations)
+# ----------------------------------------------------------------------------------------------
+
+def random_mlp(seed, depth, activation, final_tanh, in_dim=5, out_dim=3, dtype=torch.float64,
+               no_bias_layer=False):
+    """A small nn.Sequential MLP with random hidden widths, seeded."""
+    gen = torch.Generator().manual_seed(seed)
+    widths = [in_dim] + [int(torch.randint(2, 9, (1,), generator=gen)) for _ in range(depth)] + [out_dim]
+    torch.manual_seed(seed)
+    layers = []
+    for j, (fan_in, fan_out) in enumerate(zip(widths[:-1], widths[1:])):
+        layers.append(nn.Linear(fan_in, fan_out, bias=not (no_bias_layer and j == 0)))
+        if j < len(widths) - 2:
+            layers.append(activation())
+    if final_tanh:
+        layers.append(nn.Tanh())
+    return nn.Sequential(*layers).to(dtype)
+
+
+def td3_actor(seed, obs_dim=17, act_dim=6, hidden=(64, 64), low=-1.0, high=1.0):
+    torch.manual_seed(seed)
+    return td3.Actor(obs_dim, act_dim, np.full(act_dim, low), np.full(act_dim, high), hidden)
+
+
+def brute_force_sensitivity(actor, states):
+    """Eq. 5 by brute force: one autograd.grad per sample i and output k."""
+    params = list(actor.parameters())
+    n_out = actor(states[:1]).shape[-1]
+    total = torch.zeros(sum(p.numel() for p in params), dtype=torch.float64)
+    for k in range(n_out):
+        acc = torch.zeros_like(total)
+        for i in range(states.shape[0]):
+            out = actor(states[i:i + 1])[0, k]
+            grads = torch.autograd.grad(out, params, allow_unused=True)
+            acc += torch.cat([(torch.zeros_like(p) if g is None else g).flatten()
+                              for g, p in zip(grads, params)]).abs().double()
+        total += acc ** 2
+    return total.sqrt()
+
+
+def eq7_loop(a, b):
+    """Eq. 7 with an explicit Python loop over states and action dimensions."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    total, count = 0.0, 0
+    for i in range(a.shape[0]):
+        for k in range(a.shape[1]):
+            total += (a[i, k] - b[i, k]) ** 2
+            count += 1
+    return math.sqrt(total / count)
+
+
+def eq7_numpy(actor_a, actor_b, states):
+    """Eq. 7 on two policies' actions, computed in float64 numpy."""
+    with torch.no_grad():
+        a = actor_a(states).double().numpy()
+        b = actor_b(states).double().numpy()
+    return float(np.sqrt(np.mean((a - b) ** 2)))
+
+
+def flat(module):
+    return parameters_to_vector(module.parameters()).detach().clone()
+
+
+def assert_unchanged(module, snapshot):
+    for (name, v), (name0, v0) in zip(module.state_dict().items(), snapshot.items()):
+        assert name == name0 and torch.equal(v, v0), f"{name} changed"
+
+
+def snapshot(module):
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def hand_rank_weights(n):
+    raw = [math.log((n + 1) / i) for i in range(1, n + 1)]
+    return [r / sum(raw) for r in raw]
+
+
+# ----------------------------------------------------------------------------------------------
+# Eq. 5: sensitivity
+# ----------------------------------------------------------------------------------------------
+
+MLP_CASES = [(seed, depth, act, final_tanh)
+             for seed, (depth, act, final_tanh) in enumerate(
+                 [(1, nn.ReLU, False), (2, nn.ReLU, False), (3, nn.ReLU, True),
+                  (1, nn.Tanh, True), (2, nn.Tanh, False), (3, nn.Tanh, True)])]
+
+
+@pytest.mark.parametrize("seed,depth,act,final_tanh", MLP_CASES)
+def test_sensitivity_matches_brute_force_on_random_mlps(seed, depth, act, final_tanh):
+    """Eq. 5: sens = sqrt(sum_k (sum_i |d pi(s_i)_k / d theta|)^2), flat in parameters_to_vector order."""
+    actor = random_mlp(seed, depth, act, final_tanh, no_bias_layer=(seed % 2 == 1))
+    states = torch.randn(7, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(100 + seed))
+    got = brp.sensitivity(actor, states)
+    expected = brute_force_sensitivity(actor, states)
+    assert got.shape == expected.shape == (sum(p.numel() for p in actor.parameters()),)
+    torch.testing.assert_close(got.double(), expected, rtol=1e-10, atol=1e-12)
+
+
+def test_sensitivity_matches_brute_force_on_td3_actor():
+    """Eq. 5 on td3.Actor, whose tanh output is scaled and offset by buffers."""
+    torch.manual_seed(3)
+    actor = td3.Actor(4, 3, np.array([-2.0, 0.0, -0.5]), np.array([1.0, 3.0, 0.5]), (6, 5)).double()
+    states = torch.randn(6, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    torch.testing.assert_close(brp.sensitivity(actor, states).double(),
+                               brute_force_sensitivity(actor, states), rtol=1e-10, atol=1e-12)
+
+
+class _ExtraParam(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.lin = nn.Linear(3, 2)
+        self.gain = nn.Parameter(torch.ones(2))
+
+    def forward(self, x):
+        return self.lin(x) * self.gain
+
+
+@pytest.mark.parametrize("make", [
+    lambda: nn.Sequential(nn.Linear(3, 4), nn.LayerNorm(4), nn.Linear(4, 2)),
+    _ExtraParam,
+], ids=["layernorm", "raw_parameter"])
+def test_sensitivity_rejects_non_linear_parameters(make):
+    """Eq. 5 via linear-layer hooks is only exact for MLPs of nn.Linear: others must raise ValueError."""
+    with pytest.raises(ValueError):
+        brp.sensitivity(make(), torch.randn(4, 3))
+
+
+# ----------------------------------------------------------------------------------------------
+# Eq. 7: divergence
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("shape", [(1, 1), (5, 3), (16, 6)])
+def test_divergence_matches_hand_loop(shape):
+    """Eq. 7: d = sqrt(1/N sum_k E_s[(a - b)^2]), checked with an explicit loop."""
+    g = torch.Generator().manual_seed(sum(shape))
+    a = torch.randn(shape, dtype=torch.float64, generator=g)
+    b = torch.randn(shape, dtype=torch.float64, generator=g)
+    assert brp.divergence(a, b).item() == pytest.approx(eq7_loop(a, b), rel=1e-12)
+
+
+def test_divergence_gradient():
+    """Eq. 7 is differentiable: gradcheck against finite differences, and finite at a == b."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(6, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    b = torch.randn(6, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    assert torch.autograd.gradcheck(brp.divergence, (a, b))
+    same = a.detach().clone().requires_grad_(True)
+    brp.divergence(same, a.detach()).backward()
+    assert torch.isfinite(same.grad).all()
+
+
+# ----------------------------------------------------------------------------------------------
+# Algorithm 1 / eq. 6: perturb and brp
+# ----------------------------------------------------------------------------------------------
+
+PERTURB_ACTORS = {
+    "relu1": lambda: random_mlp(11, 1, nn.ReLU, False, dtype=torch.float32),
+    "relu2": lambda: random_mlp(12, 2, nn.ReLU, False, dtype=torch.float32),
+    "relu3_tanh": lambda: random_mlp(13, 3, nn.ReLU, True, dtype=torch.float32),
+    "tanh2": lambda: random_mlp(14, 2, nn.Tanh, False, dtype=torch.float32),
+    "tanh3_tanh": lambda: random_mlp(15, 3, nn.Tanh, True, dtype=torch.float32),
+    "td3_actor_a": lambda: td3_actor(16),
+    "td3_actor_b": lambda: td3_actor(17),
+}
+
+
+@pytest.mark.parametrize("eps_index,eps", enumerate([5e-3, 1e-4, 1e-5]))
+@pytest.mark.parametrize("actor_index,name", enumerate(PERTURB_ACTORS))
+def test_perturb_reaches_target_divergence(actor_index, name, eps_index, eps):
+    """Algorithm 1 lines 4-13: the offspring's eq. 7 divergence is within eps of the target."""
+    actor = PERTURB_ACTORS[name]()
+    in_dim = actor[0].in_features if isinstance(actor, nn.Sequential) else 17
+    g = torch.Generator().manual_seed(10 * actor_index + eps_index)
+    states = torch.randn(128, in_dim, generator=g)
+    before = snapshot(actor)
+    targets = (1.0 - torch.rand(3, generator=g, dtype=torch.float64)).tolist()  # in (0, 1]
+    for target in targets:
+        child = brp.perturb(actor, states, target, eps=eps, generator=g)
+        assert child is not actor
+        assert torch.isfinite(flat(child)).all()
+        d = eq7_numpy(actor, child, states)
+        # tiny slack for float32 rounding of the network outputs' mean of squares
+        assert abs(d - target) <= eps + 1e-6 * target, (target, d)
+        assert_unchanged(actor, before)
+
+
+def test_perturb_direction_is_r_z_over_sens_and_keeps_insensitive_parameters():
+    """Eq. 6: child = theta + r z / Sens, z ~ N(0, I); parameters with sens = 0 (dead ReLU) stay put."""
+    torch.manual_seed(5)
+    actor = nn.Sequential(nn.Linear(4, 6), nn.ReLU(), nn.Linear(6, 6), nn.ReLU(), nn.Linear(6, 2)).double()
+    with torch.no_grad():
+        actor[0].bias[2] = -1e3  # hidden unit 2 is dead on every state
+    states = torch.randn(64, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+    sens = brute_force_sensitivity(actor, states)
+    # Indices of the dead unit's incoming weights, its bias, and its outgoing weights.
+    n_w1, n_b1 = actor[0].weight.numel(), actor[0].bias.numel()
+    w1_idx = torch.arange(2 * 4, 3 * 4)
+    b1_idx = torch.tensor([n_w1 + 2])
+    w2_idx = n_w1 + n_b1 + torch.arange(6) * 6 + 2
+    dead = torch.cat([w1_idx, b1_idx, w2_idx])
+    assert (sens[dead] == 0).all()
+
+    g = torch.Generator().manual_seed(7)
+    z = torch.randn(sens.shape, generator=torch.Generator().set_state(g.get_state()), dtype=torch.float64)
+    theta = flat(actor)
+    child = brp.perturb(actor, states, 0.3, eps=1e-4, generator=g)
+    delta = flat(child) - theta
+    assert torch.isfinite(delta).all()
+    assert (delta[dead] == 0).all()
+    live = sens > 0
+    assert live.sum() > len(dead)
+    scaled = delta[live] * sens[live] / z[live]  # r, the same for every live parameter
+    r = scaled.mean()
+    assert r > 0
+    torch.testing.assert_close(scaled, torch.full_like(scaled, r.item()), rtol=1e-8, atol=0)
+    assert abs(eq7_numpy(actor, child, states) - 0.3) <= 1e-4
+
+
+def test_perturb_target_zero_is_exact_copy():
+    """Algorithm 1 with Delta_i = 0: the offspring has exactly the center's parameters."""
+    actor = td3_actor(20, hidden=(16, 16))
+    states = torch.randn(32, 17, generator=torch.Generator().manual_seed(0))
+    child = brp.perturb(actor, states, 0.0, generator=torch.Generator().manual_seed(1))
+    assert child is not actor
+    assert torch.equal(flat(child), flat(actor))
+    with torch.no_grad():
+        next(child.parameters()).add_(1.0)
+    assert not torch.equal(flat(child), flat(actor))  # a copy, not shared storage
+
+
+def check_stratified(targets, n, max_delta, floor=0.01):
+    """Sorted targets fall one per bin [j, j+1] * max_delta / n, after the authors' clip at 0.01
+    (applied only when max_delta exceeds it)."""
+    f = floor if max_delta > floor else 0.0
+    assert len(targets) == n
+    for j, t in enumerate(sorted(targets)):
+        assert 0.0 <= t <= max_delta
+        lo, hi = max(j * max_delta / n, f), max((j + 1) * max_delta / n, f)
+        assert lo - 1e-12 <= t <= hi + 1e-12, (j, t, lo, hi)
+
+
+@pytest.mark.parametrize("n,max_delta,seed", [(5, 0.1, 0), (5, 0.1, 1), (4, 0.5, 2), (5, 0.02, 3), (3, 1.0, 4)])
+def test_brp_offspring_and_stratified_targets(n, max_delta, seed):
+    """Algorithm 1: n offspring, targets stratified-uniform on [0, Delta_max], each reached within eps."""
+    center = td3_actor(30 + seed, hidden=(32, 32))
+    g = torch.Generator().manual_seed(seed)
+    states = torch.randn(64, 17, generator=g)
+    before = snapshot(center)
+    eps = 1e-3
+    offspring, targets = brp.brp(center, states, n, max_delta, eps=eps, generator=g)
+    assert len(offspring) == len(targets) == n
+    check_stratified(targets, n, max_delta)
+    for child, t in zip(offspring, targets):
+        assert abs(eq7_numpy(center, child, states) - t) <= eps + 1e-6
+    assert_unchanged(center, before)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_stratified_targets_one_per_bin(seed):
+    """Algorithm 1 line 4 (authors' stratified variant): sorted targets fall one per equal bin."""
+    g = torch.Generator().manual_seed(seed)
+    n = int(torch.randint(1, 9, (1,), generator=g))
+    max_delta = float(torch.rand(1, generator=g)) * 2
+    check_stratified(brp.stratified_targets(n, max_delta, g), n, max_delta)
+
+
+def test_brp_max_delta_zero_gives_copies_and_negative_raises():
+    """Algorithm 1 with Delta_max = 0 (no BRP, fig. 3a): offspring are exact copies; Delta_max < 0 is an error."""
+    center = td3_actor(40, hidden=(16, 16))
+    states = torch.randn(32, 17, generator=torch.Generator().manual_seed(0))
+    offspring, targets = brp.brp(center, states, 4, 0.0, generator=torch.Generator().manual_seed(1))
+    assert targets == [0.0] * 4
+    for child in offspring:
+        assert child is not center and torch.equal(flat(child), flat(center))
+    with pytest.raises(ValueError):
+        brp.brp(center, states, 4, -0.1, generator=torch.Generator().manual_seed(1))
+
+
+# ----------------------------------------------------------------------------------------------
+# Eq. 8: BTT
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("target,sigma", [(0.0, 0.1), (0.3, 0.1), (0.05, 0.5), (1.0, 0.02)])
+def test_btt_penalty_is_gaussian_nll(target, sigma):
+    """Eq. 8: penalty = -ln N(d; Delta_target, sigma_BTT), d from eq. 7."""
+    g = torch.Generator().manual_seed(int(target * 100 + sigma * 1000))
+    a = torch.randn(10, 3, dtype=torch.float64, generator=g)
+    c = torch.randn(10, 3, dtype=torch.float64, generator=g)
+    d = torch.tensor(eq7_loop(a, c), dtype=torch.float64)
+    expected = -torch.distributions.Normal(torch.tensor(target, dtype=torch.float64), sigma).log_prob(d)
+    torch.testing.assert_close(btt.btt_penalty(a, c, target, sigma).double(), expected, rtol=1e-12, atol=1e-12)
+
+    q = torch.randn(10, 1, dtype=torch.float64, generator=g)
+    alpha = 0.7
+    torch.testing.assert_close(btt.btt_actor_loss(q, a, c, target, sigma, alpha).double(),
+                               -q.mean() + alpha * expected, rtol=1e-12, atol=1e-12)
+
+
+def test_btt_center_actions_get_no_gradient():
+    """Eq. 8: the center is fixed during BTT, so only the offspring's actions receive a gradient."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(8, 2, generator=g, requires_grad=True)
+    c = torch.randn(8, 2, generator=g, requires_grad=True)
+    btt.btt_actor_loss(torch.randn(8, 1, generator=g), a, c, 0.2, 0.1, 1.0).backward()
+    assert c.grad is None
+    assert a.grad is not None and torch.isfinite(a.grad).all() and a.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("factor", [0.4, 1.8])
+def test_btt_penalty_minimiser_reaches_target(factor):
+    """Eq. 8: minimising the potential well alone drives d(pi_theta, pi_i) to Delta_target."""
+    torch.manual_seed(1)
+    actor = nn.Sequential(nn.Linear(4, 16), nn.Tanh(), nn.Linear(16, 2))
+    g = torch.Generator().manual_seed(2)
+    states = torch.randn(64, 4, generator=g)
+    center = copy.deepcopy(actor)  # same architecture, so any divergence down to 0 is reachable
+    with torch.no_grad():
+        for p in center.parameters():
+            p.add_(0.3 * torch.randn(p.shape, generator=g))
+        center_actions = center(states)
+        start = eq7_loop(actor(states), center_actions)
+    target = factor * start  # one target below, one above the starting divergence
+    opt = torch.optim.Adam(actor.parameters(), lr=3e-3)
+    for step in range(600):
+        lr = 3e-3 if step < 400 else 3e-4
+        for group in opt.param_groups:
+            group["lr"] = lr
+        loss = btt.btt_penalty(actor(states), center_actions, target, 0.1)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        d = eq7_loop(actor(states), center_actions)
+    assert abs(d - target) <= 0.02 * target + 1e-3, (start, target, d)
+
+
+# ----------------------------------------------------------------------------------------------
+# Selection: rank weights, linear recombination, eq. 9 distillation
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 10])
+def test_rank_weights(n):
+    """Appendix 0.1: w_i = ln((n+1)/i) / sum_j ln((n+1)/j), decreasing in rank, summing to 1."""
+    w = recombine.rank_weights(n)
+    assert w.tolist() == pytest.approx(hand_rank_weights(n), rel=1e-12, abs=1e-15)
+    assert float(w.sum()) == pytest.approx(1.0, abs=1e-12)
+    assert all(x > y for x, y in zip(w.tolist(), w.tolist()[1:]))
+
+
+def make_population(n, seed, hidden=(8,)):
+    torch.manual_seed(seed)
+    return [td3.Actor(4, 2, np.array([-1.0, 0.0]), np.array([1.0, 2.0]), hidden) for _ in range(n)]
+
+
+@pytest.mark.parametrize("n,seed", [(2, 0), (5, 1), (7, 2)])
+def test_recombine_weighted_sum_by_rank(n, seed):
+    """Appendix 0.1: new center = sum_i w_i theta_i, theta_i ranked by return (best first), any input order."""
+    actors = make_population(n, seed)
+    g = torch.Generator().manual_seed(seed)
+    returns = (torch.randn(n, generator=g, dtype=torch.float64) * 100).tolist()
+    snaps = [snapshot(a) for a in actors]
+
+    ranked = sorted(range(n), key=lambda i: returns[i], reverse=True)
+    w = hand_rank_weights(n)
+    expected = sum(w[r] * flat(actors[i]).double() for r, i in enumerate(ranked))
+
+    center = recombine.recombine(actors, returns)
+    torch.testing.assert_close(flat(center).double(), expected, rtol=1e-6, atol=1e-7)
+    assert torch.equal(center.scale, actors[0].scale) and torch.equal(center.offset, actors[0].offset)
+    for a, s in zip(actors, snaps):
+        assert_unchanged(a, s)
+
+    perm = torch.randperm(n, generator=g).tolist()
+    center_perm = recombine.recombine([actors[i] for i in perm], [returns[i] for i in perm])
+    assert torch.equal(flat(center_perm), flat(center))
+    for a, s in zip(actors, snaps):
+        assert_unchanged(a, s)
+
+
+def eq9_loss(student, actors, returns, states):
+    """Eq. 9 by hand (mean over states): sum_i w_i ||pi(s) - pi_i(s)||^2 with rank weights."""
+    n = len(actors)
+    ranked = sorted(range(n), key=lambda i: returns[i], reverse=True)
+    w = hand_rank_weights(n)
+    with torch.no_grad():
+        a = student(states).double()
+        teachers = [actors[i](states).double() for i in ranked]
+    loss = sum(wr * (a - t).pow(2).sum(-1).mean() for wr, t in zip(w, teachers))
+    mean_teacher = sum(wr * t for wr, t in zip(w, teachers))
+    return float(loss), float((a - mean_teacher).pow(2).sum(-1).mean())
+
+
+def test_distill_moves_center_toward_weighted_mean_teacher():
+    """Eq. 9: distillation lowers sum_i w_i ||pi(s) - pi_i(s)||^2, i.e. moves pi(s) to sum_i w_i pi_i(s)."""
+    actors = make_population(4, 50, hidden=(16, 16))
+    center = make_population(1, 51, hidden=(16, 16))[0]
+    returns = [3.0, -1.0, 7.0, 0.5]
+    g = torch.Generator().manual_seed(0)
+    states = torch.randn(256, 4, generator=g)
+    before_center, snaps = snapshot(center), [snapshot(a) for a in actors]
+    loss0, gap0 = eq9_loss(center, actors, returns, states)
+    student = recombine.distill(center, actors, returns, states, n_steps=300, lr=1e-2,
+                                batch_size=64, generator=g)
+    loss1, gap1 = eq9_loss(student, actors, returns, states)
+    # eq. 9 = ||pi - weighted mean||^2 + a constant: the reducible gap must shrink a lot
+    assert loss0 - loss1 == pytest.approx(gap0 - gap1, rel=1e-6, abs=1e-9)
+    assert gap1 < 0.2 * gap0, (gap0, gap1)
+    assert loss1 < loss0
+    assert_unchanged(center, before_center)
+    for a, s in zip(actors, snaps):
+        assert_unchanged(a, s)
+
+
+# ----------------------------------------------------------------------------------------------
+# TD3 (section 3.2)
+# ----------------------------------------------------------------------------------------------
+
+OBS, ACT = 3, 2
+LOW, HIGH = np.array([-1.0, 0.0]), np.array([1.0, 3.0])
+
+
+def q_head(critic, h, obs, action):
+    """Q-network head h evaluated layer by layer with F.linear, independent of the batched forward."""
+    x = torch.cat([obs, action], -1)
+    n = len(critic.weights)
+    for j, (w, b) in enumerate(zip(critic.weights, critic.biases)):
+        x = nn.functional.linear(x, w[h].T, b[h, 0])
+        if j < n - 1:
+            x = torch.relu(x)
+    return x
+
+
+def fill_buffer(transitions, capacity=16):
+    buf = td3.ReplayBuffer(OBS, ACT, capacity)
+    for t in transitions:
+        buf.add(*t)
+    return buf
+
+
+def make_transitions(terminated, seed):
+    rng = np.random.default_rng(seed)
+    return [(rng.normal(size=OBS), rng.uniform(LOW, HIGH), float(rng.normal()), rng.normal(size=OBS), term)
+            for term in terminated]
+
+
+def hand_critic_loss(agent, transitions, gen, *, variant=None, clip_noise=True, clip_action=True,
+                     mask_terminal=True):
+    """Critic loss of eq. 3 with TD3's tricks, by hand, reproducing the draws of one train step."""
+    g = torch.Generator().set_state(gen.get_state())
+    B = agent.batch_size
+    idx = torch.randint(0, len(transitions), (B,), generator=g)
+    noise = torch.randn((B, ACT), generator=g)
+    rows = [transitions[i] for i in idx.tolist()]
+    s = torch.tensor(np.array([r[0] for r in rows]), dtype=torch.float32)
+    a = torch.tensor(np.array([r[1] for r in rows]), dtype=torch.float32)
+    rew = torch.tensor([[r[2]] for r in rows], dtype=torch.float32)
+    s2 = torch.tensor(np.array([r[3] for r in rows]), dtype=torch.float32)
+    done = torch.tensor([[float(r[4])] for r in rows], dtype=torch.float32)
+    low, high = torch.tensor(LOW, dtype=torch.float32), torch.tensor(HIGH, dtype=torch.float32)
+    scale = (high - low) / 2
+    with torch.no_grad():
+        eps = noise * agent.policy_noise
+        if clip_noise:
+            eps = eps.clamp(-agent.noise_clip, agent.noise_clip)
+        a2 = agent.actor_target(s2) + eps * scale
+        if clip_action:
+            a2 = torch.max(torch.min(a2, high), low)
+        q1 = q_head(agent.critic_target, 0, s2, a2)
+        q2 = q_head(agent.critic_target, 1, s2, a2)
+        q_next = {None: torch.min(q1, q2), "q1": q1, "q2": q2, "max": torch.max(q1, q2)}[variant]
+        y = rew + agent.gamma * ((1 - done) if mask_terminal else 1.0) * q_next
+        return float(sum(((q_head(agent.critic, h, s, a) - y) ** 2).mean() for h in range(2)))
+
+
+def make_agent(seed, policy_noise, batch_size=12):
+    torch.manual_seed(seed)
+    agent = td3.TD3(OBS, ACT, LOW, HIGH, hidden=(8, 8), lr=1e-3, gamma=0.9, tau=0.1,
+                    policy_noise=policy_noise, noise_clip=0.5, batch_size=batch_size)
+    with torch.no_grad():  # push the target policy near its bounds so that a' must be clipped
+        agent.actor_target.net[0][-1].bias.copy_(torch.tensor([2.0, -2.0]))
+    return agent
+
+
+@pytest.mark.parametrize("terminated", [[0, 0, 0, 0, 0], [1, 1, 1, 1, 1], [0, 1, 0, 1, 1]],
+                         ids=["bootstrap", "terminal", "mixed"])
+@pytest.mark.parametrize("policy_noise", [0.0, 0.2, 10.0])
+def test_td3_critic_target(terminated, policy_noise):
+    """Eq. 3 + TD3: y = r + gamma (1 - term) min_j Q'_j(s', clip(pi'(s') + clip(noise) * scale, low, high))."""
+    agent = make_agent(0, policy_noise)
+    transitions = make_transitions(terminated, 1)
+    buf = fill_buffer(transitions)
+    gen = torch.Generator().manual_seed(2)
+    expected = hand_critic_loss(agent, transitions, gen)
+    got = agent.train(buf, 1, generator=gen)["critic_loss"]
+    assert got == pytest.approx(expected, rel=1e-5)
+
+
+def test_td3_critic_target_is_sensitive_to_each_trick():
+    """Eq. 3 + TD3 tricks: the hand target differs from variants without min, clips or terminal mask."""
+    agent = make_agent(0, 10.0, batch_size=32)
+    transitions = make_transitions([0, 1, 0, 1, 0, 0, 0, 0], 3)
+    with torch.no_grad():  # shift Q2' so that it is the smaller head on some next states, not all
+        s2 = torch.tensor(np.array([t[3] for t in transitions]), dtype=torch.float32)
+        a2 = agent.actor_target(s2)
+        gap = q_head(agent.critic_target, 0, s2, a2) - q_head(agent.critic_target, 1, s2, a2)
+        agent.critic_target.biases[-1][1] += gap.median()
+    buf = fill_buffer(transitions)
+    gen = torch.Generator().manual_seed(4)
+    expected = hand_critic_loss(agent, transitions, gen)
+    variants = {
+        "max_heads": hand_critic_loss(agent, transitions, gen, variant="max"),
+        "q1_only": hand_critic_loss(agent, transitions, gen, variant="q1"),
+        "q2_only": hand_critic_loss(agent, transitions, gen, variant="q2"),
+        "no_noise_clip": hand_critic_loss(agent, transitions, gen, clip_noise=False),
+        "no_action_clip": hand_critic_loss(agent, transitions, gen, clip_action=False),
+        "no_terminal_mask": hand_critic_loss(agent, transitions, gen, mask_terminal=False),
+    }
+    got = agent.train(buf, 1, generator=gen)["critic_loss"]
+    assert got == pytest.approx(expected, rel=1e-5)
+    for name, value in variants.items():
+        assert abs(value - expected) > 1e-3 * abs(expected), f"setup does not exercise {name}"
+        assert got != pytest.approx(value, rel=1e-5), name
+
+
+def test_td3_target_networks_polyak():
+    """Section 3.2 (delayed targets): after a step, theta' = (1 - tau) theta'_old + tau theta_new."""
+    agent = make_agent(5, 0.2)
+    buf = fill_buffer(make_transitions([0, 0, 1, 0], 6))
+    old_critic_t, old_actor_t = flat(agent.critic_target), flat(agent.actor_target)
+    agent.train(buf, 1, generator=torch.Generator().manual_seed(7))
+    tau = agent.tau
+    torch.testing.assert_close(flat(agent.critic_target),
+                               (1 - tau) * old_critic_t + tau * flat(agent.critic), rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(flat(agent.actor_target),
+                               (1 - tau) * old_actor_t + tau * flat(agent.actor), rtol=1e-6, atol=1e-7)
+
+
+def test_critic_first_head_slice():
+    """Twin critics: heads=slice(0, 1) gives Q1 alone, equal to head 0 of the full forward and to Q1 by hand."""
+    torch.manual_seed(0)
+    critic = td3.Critic(OBS, ACT, (8, 8))
+    g = torch.Generator().manual_seed(1)
+    s, a = torch.randn(9, OBS, generator=g), torch.randn(9, ACT, generator=g)
+    full = critic(s, a)
+    assert full.shape == (2, 9, 1)
+    q1 = critic(s, a, heads=slice(0, 1))
+    assert q1.shape == (1, 9, 1)
+    torch.testing.assert_close(q1[0], full[0], rtol=1e-6, atol=1e-6)
+    for h in range(2):
+        torch.testing.assert_close(full[h], q_head(critic, h, s, a), rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(full[0], full[1])
+
+
+def test_replay_buffer_round_trip():
+    """Replay buffer D: a sampled minibatch holds exactly the stored (s, a, r, s', terminated) at uniform indices."""
+    transitions = make_transitions([0, 1, 0, 0, 1, 0], 8)
+    buf = fill_buffer(transitions, capacity=10)
+    assert buf.size == 6
+    gen = torch.Generator().manual_seed(9)
+    idx = torch.randint(0, 6, (20,), generator=torch.Generator().set_state(gen.get_state())).tolist()
+    obs, action, reward, next_obs, terminated = buf.sample(20, gen)
+    for row, i in enumerate(idx):
+        s, a, r, s2, term = transitions[i]
+        np.testing.assert_allclose(obs[row].numpy(), s, rtol=1e-6)
+        np.testing.assert_allclose(action[row].numpy(), a, rtol=1e-6)
+        assert reward[row, 0].item() == pytest.approx(r, rel=1e-6)
+        np.testing.assert_allclose(next_obs[row].numpy(), s2, rtol=1e-6)
+        assert terminated[row, 0].item() == float(term)
+
+
+@pytest.mark.parametrize("mode", ["add", "extend"])
+def test_replay_buffer_ring_overwrite(mode):
+    """Replay buffer D: when full, the oldest transitions are overwritten and only the newest remain."""
+    cap, n = 4, 11
+    buf = td3.ReplayBuffer(1, 1, cap)
+    if mode == "add":
+        for t in range(n):
+            buf.add([t], [t + 0.5], float(t), [t + 1], 0)
+    else:
+        buf.extend(td3.transition_rows([[t] for t in range(n)], [[t + 0.5] for t in range(n)],
+                                       [float(t) for t in range(n)], [[t + 1] for t in range(n)], [0] * n))
+    assert buf.size == cap
+    obs, action, reward, next_obs, _ = buf.sample(400, torch.Generator().manual_seed(0))
+    assert set(obs[:, 0].tolist()) == set(float(t) for t in range(n - cap, n))
+    torch.testing.assert_close(action, obs + 0.5)
+    torch.testing.assert_close(reward, obs)
+    torch.testing.assert_close(next_obs, obs + 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Delayed reward environment (section 5.2)
+# ----------------------------------------------------------------------------------------------
+
+class TerminateAt(gym.Wrapper):
+    """Terminates the episode at a chosen step (an early termination)."""
+
+    def __init__(self, env, step):
+        super().__init__(env)
+        self.stop, self.t = step, 0
+
+    def reset(self, **kwargs):
+        self.t = 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        self.t += 1
+        return obs, r, term or self.t == self.stop, trunc, info
+
+
+def run_episode(env, actions, seed):
+    obs, _ = env.reset(seed=seed)
+    out = {"obs": [obs], "rew": [], "term": [], "trunc": []}
+    for a in actions:
+        obs, r, term, trunc, _ = env.step(a)
+        out["obs"].append(obs)
+        out["rew"].append(float(r))
+        out["term"].append(term)
+        out["trunc"].append(trunc)
+        if term or trunc:
+            break
+    return out
+
+
+def check_delayed_against_plain(plain, delayed, delay):
+    n = len(plain["rew"])
+    assert len(delayed["rew"]) == n
+    for o1, o2 in zip(plain["obs"], delayed["obs"]):
+        np.testing.assert_allclose(o2, o1, rtol=1e-9, atol=0)
+    assert plain["term"] == delayed["term"] and plain["trunc"] == delayed["trunc"]
+    assert plain["term"][-1] or plain["trunc"][-1]
+    last = 0
+    for t in range(1, n + 1):
+        released = delayed["rew"][t - 1]
+        if t % delay == 0 or t == n:
+            expected = sum(plain["rew"][last:t])
+            assert released == pytest.approx(expected, rel=1e-9, abs=1e-12), t
+            last = t
+        else:
+            assert released == 0.0, t
+    assert sum(delayed["rew"]) == pytest.approx(sum(plain["rew"]), rel=1e-9, abs=1e-12)
+
+
+@pytest.mark.parametrize("version", ["v4", "v5"])
+def test_delayed_half_cheetah_registered(version):
+    """Section 5.2: importing delayed_env registers DelayedHalfCheetah, a DelayedReward around HalfCheetah."""
+    assert f"DelayedHalfCheetah-{version}" in gym.registry
+    env = gym.make(f"DelayedHalfCheetah-{version}")
+    wrapper, found = env, None
+    while hasattr(wrapper, "env"):
+        if isinstance(wrapper, delayed_env.DelayedReward):
+            found = wrapper
+        wrapper = wrapper.env
+    assert found is not None and found.delay == 20
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    env.close()
+
+
+@pytest.mark.parametrize("limit,terminate_at", [(95, None), (60, None), (200, 47)])
+def test_delayed_half_cheetah_matches_plain(limit, terminate_at):
+    """Section 5.2: same observations, flags and return; reward released every 20 steps and at the end."""
+    def make():
+        env = gym.make("HalfCheetah-v4", max_episode_steps=limit)
+        return TerminateAt(env, terminate_at) if terminate_at else env
+
+    rng = np.random.default_rng(limit)
+    plain_env, delayed = make(), delayed_env.DelayedReward(make(), 20)
+    actions = rng.uniform(plain_env.action_space.low, plain_env.action_space.high, size=(limit, 6))
+    plain = run_episode(plain_env, actions, seed=3)
+    late = run_episode(delayed, actions, seed=3)
+    assert len(plain["rew"]) == (terminate_at or limit)
+    check_delayed_against_plain(plain, late, 20)
+    plain_env.close()
+    delayed.close()
+
+
+def test_registered_delayed_half_cheetah_with_time_limit_keeps_return():
+    """Section 5.2: gym.make('DelayedHalfCheetah-v4', max_episode_steps=95) must release the reward at the cut."""
+    limit = 95
+    rng = np.random.default_rng(0)
+    plain_env = gym.make("HalfCheetah-v4", max_episode_steps=limit)
+    delayed = gym.make("DelayedHalfCheetah-v4", max_episode_steps=limit)
+    actions = rng.uniform(plain_env.action_space.low, plain_env.action_space.high, size=(limit, 6))
+    plain = run_episode(plain_env, actions, seed=1)
+    late = run_episode(delayed, actions, seed=1)
+    assert len(plain["rew"]) == limit
+    check_delayed_against_plain(plain, late, 20)
+    plain_env.close()
+    delayed.close()
+
+
+class CountEnv(gym.Env):
+    """Deterministic toy env: reward at step t is t; ends by termination or truncation at set steps."""
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (1,), np.float64)
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def __init__(self, terminate_at=None, truncate_at=None):
+        self.terminate_at, self.truncate_at, self.t = terminate_at, truncate_at, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return np.zeros(1), {}
+
+    def step(self, action):
+        self.t += 1
+        return (np.array([float(self.t)]), float(self.t), self.t == self.terminate_at,
+                self.t == self.truncate_at, {})
+
+
+def arithmetic_sum(a, b):
+    """1 * a + ... + b in closed form."""
+    return (a + b) * (b - a + 1) / 2
+
+
+@pytest.mark.parametrize("delay,terminate_at,truncate_at", [
+    (20, 47, None), (20, None, 33), (20, 60, None), (7, 23, None), (1, 5, None), (50, 12, None)])
+def test_delayed_reward_on_counting_env(delay, terminate_at, truncate_at):
+    """Section 5.2: released reward = closed-form sum of t since the last release, every `delay` steps and at the end."""
+    env = delayed_env.DelayedReward(CountEnv(terminate_at, truncate_at), delay)
+    end = terminate_at or truncate_at
+    env.reset(seed=0)
+    rewards, last = [], 0
+    for t in range(1, end + 1):
+        obs, r, term, trunc, _ = env.step(np.zeros(1, np.float32))
+        assert obs[0] == t and term == (t == terminate_at) and trunc == (t == truncate_at)
+        if t % delay == 0 or t == end:
+            assert r == arithmetic_sum(last + 1, t), t
+            last = t
+        else:
+            assert r == 0.0, t
+        rewards.append(r)
+    assert sum(rewards) == arithmetic_sum(1, end)
+
+
+def test_delayed_reward_reset_discards_held_reward():
+    """Section 5.2: a reset starts a new episode: reward held from the previous episode is not released."""
+    env = delayed_env.DelayedReward(CountEnv(), 20)
+    env.reset(seed=0)
+    for _ in range(15):
+        env.step(np.zeros(1, np.float32))
+    env.reset()
+    rewards = [env.step(np.zeros(1, np.float32))[1] for _ in range(20)]
+    assert rewards[:19] == [0.0] * 19 and rewards[19] == arithmetic_sum(1, 20)
+    with pytest.raises(ValueError):
+        delayed_env.DelayedReward(CountEnv(), 0)
+
+
+# ==================================================================================================
+# End to end
+# ==================================================================================================
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 # A tiny run: lambda = 2, 200-step episodes, so every iteration (2 x 200 updates) ends a generation.
 TINY = ["--env", "HalfCheetah-v4", "--n-offspring", "2", "--hidden", "16,16", "--batch-size", "16",
         "--warmup-steps", "400", "--total-steps", "1400", "--eval-every", "400", "--eval-episodes", "2",
         "--max-episode-steps", "200", "--brp-states", "64", "--threads", "1"]
-
 
 class CrashInWorker(gym.Wrapper):
     """HalfCheetah whose simulator raises, but only inside a worker process."""
@@ -379,3 +1153,46 @@ def test_plot_groups_runs_and_tables_final_and_best(first_run, tmp_path):
     assert f"{best.mean():.1f} ± {best.std():.1f}" in table[2]
     assert (out / "learning_curves.png").exists() == has_mpl
     assert (out / "diversity.png").exists() == has_mpl
+
+
+def test_killed_main_process_leaves_no_workers(tmp_path):
+    """kill -9 of the main process: its workers notice and exit within seconds, even mid-training."""
+    proc = start_parallel_run(tmp_path)
+    kids = wait_for_workers(proc)
+    time.sleep(2)
+    proc.kill()
+    proc.wait()
+    deadline = time.time() + 10
+    while time.time() < deadline and any(os.path.exists(f"/proc/{k}") for k in kids):
+        time.sleep(0.2)
+    assert not any(os.path.exists(f"/proc/{k}") for k in kids)
+
+
+@pytest.mark.parametrize("ablation", [["--brp-max-delta", "0"], ["--alpha", "0"], ["--recombine", "distill"]])
+def test_figure_3_ablations_run(ablation, tmp_path):
+    """The ablations of Figure 3 run end to end; without BRP every offspring starts as the center."""
+    run_dir = tiny_run(tmp_path, *ablation, "--total-steps", "1200")
+    assert int(read_eval(run_dir)[-1]["generation"]) >= 2
+    rows = [r for r in read_rows(run_dir, "population.csv") if r["brp_target"]]
+    assert rows
+    if ablation[0] == "--brp-max-delta":
+        assert all(float(r["brp_target"]) == 0 and float(r["brp_divergence"]) == 0 for r in rows)
+
+
+def test_bench_quick_runs_to_the_end():
+    proc = subprocess.run([sys.executable, "bench.py", "--quick"], cwd=HERE, capture_output=True, text=True,
+                          timeout=240)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("| ")]
+    assert [line.split(".")[0] for line in lines[2:]] == ["| 1", "| 2", "| 3", "| 3", "| 3", "| 4", "| 5"]
+
+
+def test_play_video_writes_a_gif_or_says_why(first_run, tmp_path):
+    """--play --video: a GIF of the first episode where MuJoCo renders offscreen, else one line and exit 2."""
+    gif = tmp_path / "center.gif"
+    proc = subprocess.run([sys.executable, "bel.py", "--play", first_run, "--episodes", "1", "--video", str(gif)],
+                          cwd=HERE, capture_output=True, text=True, timeout=300)
+    if proc.returncode == 0:
+        assert gif.read_bytes()[:4] == b"GIF8" and "wrote" in proc.stdout
+    else:
+        assert proc.returncode == 2 and "cannot render offscreen" in proc.stderr and "Traceback" not in proc.stderr
