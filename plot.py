@@ -21,6 +21,16 @@ def read_csv(path):
         return list(csv.DictReader(f))
 
 
+def label(cfg):
+    """The algorithm, with the Figure 3 ablation it runs, if any: 'bel', 'bel (no BRP)', ..."""
+    algo = cfg.get("algo", "bel")
+    if algo != "bel":
+        return algo
+    tags = [t for t, on in (("no BRP", cfg["brp_max_delta"] == 0), ("no BTT", cfg["alpha"] == 0),
+                            ("distill", cfg["recombine"] == "distill")) if on]
+    return f"bel ({', '.join(tags)})" if tags else "bel"
+
+
 def load_run(path):
     """A run folder as a dict: env, algo, seed, eval grid steps and returns, population rows."""
     try:
@@ -33,7 +43,7 @@ def load_run(path):
     # Evaluations happen when a multiple of eval_every is crossed; label each by that multiple.
     every = cfg["eval_every"]
     steps = np.array([int(r["steps"]) // every * every for r in rows])
-    return {"path": path, "env": cfg["env"], "algo": cfg.get("algo", "bel"), "seed": cfg["seed"],
+    return {"path": path, "env": cfg["env"], "algo": label(cfg), "seed": cfg["seed"],
             "steps": steps, "returns": np.array([float(r["return_mean"]) for r in rows]),
             "population": read_csv(pop_path) if os.path.exists(pop_path) else []}
 
@@ -122,7 +132,7 @@ def main(argv=None):
               "pip install matplotlib", file=sys.stderr)
         sys.exit(1)
     plot_curves(plt, groups, os.path.join(args.out, "learning_curves.png"))
-    drew = plot_diversity(plt, [r for r in runs if r["algo"] == "bel"], os.path.join(args.out, "diversity.png"))
+    drew = plot_diversity(plt, [r for r in runs if r["algo"].startswith("bel")], os.path.join(args.out, "diversity.png"))
     print(f"wrote {args.out}/results.md, learning_curves.png" + (", diversity.png" if drew else ""))
 
 
