@@ -107,9 +107,11 @@ def parse_args(argv=None):
         if extra:
             raise UsageError(f"--resume takes its settings from RUN_DIR/config.json; drop {', '.join(extra)}")
         cfg = load_config(args.resume)
-        keep = {"resume": args.resume, "workers": args.workers, "threads": args.threads}
+        given = {a.split("=")[0] for a in argv if a.startswith("--")}
+        keep = {"resume": args.resume, **{k: getattr(args, k) for k in ("workers", "threads") if f"--{k}" in given}}
         args = build_parser().parse_args([])
-        vars(args).update({k: v for k, v in cfg.items() if k in vars(args)}, **keep)
+        vars(args).update({k: v for k, v in cfg.items() if k in vars(args)})
+        vars(args).update(keep)
         args.hidden = tuple(args.hidden)
     for name in ("n_offspring", "total_steps", "warmup_steps", "eval_every", "eval_episodes", "batch_size",
                  "buffer_size", "brp_states", "episodes"):
@@ -299,6 +301,8 @@ class WorkerPool:
         ctx = torch.multiprocessing.get_context("spawn")
         buffer.data.share_memory_()
         self.buffer, self.workers = buffer, []
+        # Workers inherit an ignored SIGINT, so a Ctrl-C during their start-up reaches the main process only.
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
         for w in range(n_workers):
             indices = list(range(w, args.n_offspring, n_workers))
             conn, child_conn = ctx.Pipe()
@@ -306,12 +310,15 @@ class WorkerPool:
             proc.start()
             child_conn.close()
             self.workers.append((proc, conn, indices))
+        signal.signal(signal.SIGINT, previous)
         # When lambda is not a multiple of N, the first lambda % N workers hold one offspring more.
-        # Those run in a second round, when the other workers are idle, on their threads too.
+        # Those run in a second round, when the other workers are idle; unless --threads was
+        # given, on the idle workers' threads too.
         base, extra = divmod(args.n_offspring, n_workers)
         self.rounds = [(threads, [idx[:base] for _, _, idx in self.workers])]
         if extra:
-            self.rounds.append((threads * n_workers // extra, [idx[base:] for _, _, idx in self.workers]))
+            wide = threads if args.threads else threads * n_workers // extra
+            self.rounds.append((wide, [idx[base:] for _, _, idx in self.workers]))
 
     def call(self, method, args):
         """Offspring.<method>(args[i]) for every offspring i, in the workers; results in offspring order."""
@@ -320,7 +327,10 @@ class WorkerPool:
             waiting = {}
             for (proc, conn, _), indices in zip(self.workers, round_indices):
                 if indices:
-                    conn.send((self.buffer.size, method, threads, {i: args[i] for i in indices}))
+                    try:
+                        conn.send((self.buffer.size, method, threads, {i: args[i] for i in indices}))
+                    except OSError:  # it died between calls
+                        raise RunError(self.death(proc, indices)) from None
                     waiting[conn] = (proc, indices)
             results.update(self.collect(waiting))
         return [results[i] for i in range(len(args))]
@@ -409,11 +419,13 @@ class CsvLog:
         if keep is not None and os.path.exists(path):
             with open(path, newline="") as f:
                 rows = [r for r in csv.DictReader(f) if keep(r)]
-        self.file = open(path, "w", newline="")
+        with open(path + ".tmp", "w", newline="") as f:  # then a rename: a kill never leaves half a file
+            writer = csv.DictWriter(f, header)
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(path + ".tmp", path)
+        self.file = open(path, "a", newline="")
         self.writer = csv.DictWriter(self.file, header)
-        self.writer.writeheader()
-        self.writer.writerows(rows)
-        self.file.flush()
 
     def write(self, **row):
         self.writer.writerow(row)
@@ -496,7 +508,7 @@ def run(args):
         env_rng(eval_env).state = ckpt["eval_env_rng"]
     else:
         run_dir = make_run_dir(args.out, args.env, algo, args.seed)
-        write_config(run_dir, args, algo, eval_env, threads=threads)
+        write_config(run_dir, args, algo, eval_env, threads_used=threads)
     eval_log = CsvLog(os.path.join(run_dir, "eval.csv"), EVAL_HEADER,
                       keep=(lambda r: int(r["steps"]) <= loop.env_steps) if args.resume else None)
     pop_log = CsvLog(os.path.join(run_dir, "population.csv"), POPULATION_HEADER,
@@ -599,10 +611,16 @@ def run(args):
                     center = recombine(actors, returns)
                 else:
                     center = distill(center, actors, returns, buffer.sample(10_000, main_gen)[0], generator=main_gen)
-                children, loop.brp_targets = brp(center, states, n, args.brp_max_delta, generator=main_gen)
+                try:
+                    children, loop.brp_targets = brp(center, states, n, args.brp_max_delta, generator=main_gen)
+                except RuntimeError as e:
+                    raise RunError(f"generation {loop.generation}: {e}") from None
                 with torch.no_grad():
                     loop.brp_divergences = [divergence(c(states), center(states)).item() for c in children]
                 loop.offspring = [parameters_to_vector(c.parameters()).detach() for c in children]
+                if not all(torch.isfinite(v).all() for v in loop.offspring):
+                    raise RunError(f"generation {loop.generation}: the new center or its BRP offspring have "
+                                   "non-finite parameters; stopped, the last good checkpoint stays")
                 loop.btt_targets = stratified_targets(n, args.btt_max_delta, main_gen)
                 loop.generation += 1
                 loop.since_tell = 0
@@ -640,7 +658,7 @@ def play(args):
     actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
     path = os.path.join(args.play, "center.pt")
     try:
-        actor.load_state_dict(torch.load(path))
+        actor.load_state_dict(torch.load(path, map_location="cpu"))
     except Exception as e:
         raise UsageError(f"cannot load the center policy {path} ({type(e).__name__}: {e})") from None
     env.reset(seed=args.seed)
@@ -679,8 +697,8 @@ def main(argv=None):
         print(f"bel.py: error: {e}", file=sys.stderr)
         sys.exit(1)
     except KeyboardInterrupt:
-        print("bel.py: interrupted; every file written so far is complete, the last checkpoint included",
-              file=sys.stderr)
+        print("bel.py: interrupted; every file written so far is complete (resume from its last checkpoint, "
+              "if one was written, with --resume RUN_DIR)", file=sys.stderr)
         sys.exit(130)
 
 

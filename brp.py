@@ -28,11 +28,12 @@ def sensitivity(actor: nn.Module, states: torch.Tensor) -> torch.Tensor:
     covered = {id(p) for m in layers for p in m.parameters()}
     if any(id(p) not in covered for p in actor.parameters()):
         raise ValueError("sensitivity() needs an MLP whose parameters all belong to nn.Linear layers")
-    inputs, outputs = [], []
+    seen = {}  # layer -> (its input, its output z), whatever the order of registration
 
     def record(module, args, out):
-        inputs.append(args[0].detach())
-        outputs.append(out)
+        if module in seen:
+            raise ValueError("sensitivity() needs each nn.Linear layer to be applied exactly once")
+        seen[module] = (args[0].detach(), out)
 
     hooks = [m.register_forward_hook(record) for m in layers]
     try:
@@ -41,10 +42,10 @@ def sensitivity(actor: nn.Module, states: torch.Tensor) -> torch.Tensor:
     finally:
         for h in hooks:
             h.remove()
-    if len(outputs) != len(layers):
+    if len(seen) != len(layers):
         raise ValueError("sensitivity() needs each nn.Linear layer to be applied exactly once")
-
-    abs_inputs = [x.abs() for x in inputs]
+    outputs = [seen[m][1] for m in layers]
+    abs_inputs = [seen[m][0].abs() for m in layers]
     sq_sum = {id(p): torch.zeros_like(p) for p in actor.parameters()}
     for k in range(actions.shape[-1]):
         # Samples are independent, so the gradient of the batch sum at z_i is sample i's own.
@@ -83,7 +84,7 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
     if sens is None:
         sens = sensitivity(actor, states)
     theta = parameters_to_vector(actor.parameters()).detach()
-    z = torch.randn(theta.shape, generator=generator, dtype=theta.dtype)
+    z = torch.randn(theta.shape, generator=generator, dtype=theta.dtype).to(theta.device)
     direction = torch.where(sens > 0, z / sens, torch.zeros_like(z))
     with torch.no_grad():
         center_actions = actor(states)
@@ -101,7 +102,10 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
         r = r * target / dr
         dr, evals = d(r), evals + 1
     lo = hi = None
-    while abs(dr - target) > eps:
+    while not abs(dr - target) <= eps:  # also true for a NaN divergence, which the check below reports
+        if not math.isfinite(dr):
+            raise RuntimeError(f"BRP reached a non-finite divergence ({dr}) at scale {r:.3g}; the center's "
+                               "parameters or sensitivities are not finite")
         if dr < target:
             lo = r
         else:

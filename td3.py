@@ -97,7 +97,8 @@ class ReplayBuffer:
 
     def sample(self, batch_size, generator=None):
         """(obs, action, reward, next_obs, terminated), uniformly with replacement."""
-        idx = torch.randint(0, self.size, (batch_size,), generator=generator, device=self.data.device)
+        device = generator.device if generator is not None else self.data.device
+        idx = torch.randint(0, self.size, (batch_size,), generator=generator, device=device).to(self.data.device)
         return torch.split(self.data[idx], self.columns, dim=-1)
 
 
@@ -232,7 +233,7 @@ def main(argv=None):
                 batch_size=args.batch_size)
     buffer = ReplayBuffer(obs_dim, act_dim, min(args.total_steps, 1_000_000))
     run_dir = bel.make_run_dir(args.out, args.env, "td3", args.seed)
-    bel.write_config(run_dir, args, "td3", env, threads=torch.get_num_threads())
+    bel.write_config(run_dir, args, "td3", env, threads_used=torch.get_num_threads())
     log = bel.CsvLog(os.path.join(run_dir, "eval.csv"), bel.EVAL_HEADER)
     print(f"td3 on {args.env}, {args.total_steps} env steps -> {run_dir}", flush=True)
 

@@ -146,6 +146,26 @@ def test_sensitivity_matches_brute_force_on_td3_actor():
                                brute_force_sensitivity(actor, states), rtol=1e-10, atol=1e-12)
 
 
+class _OutOfOrder(nn.Module):
+    """Layers registered in another order than the forward pass applies them."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(5)
+        self.second, self.first = nn.Linear(4, 3), nn.Linear(5, 4)
+
+    def forward(self, x):
+        return self.second(torch.tanh(self.first(x)))
+
+
+def test_sensitivity_does_not_depend_on_registration_order():
+    """Eq. 5 for a module whose nn.Linear layers are registered out of forward order."""
+    actor = _OutOfOrder().double()
+    states = torch.randn(6, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+    torch.testing.assert_close(brp.sensitivity(actor, states).double(),
+                               brute_force_sensitivity(actor, states), rtol=1e-10, atol=1e-12)
+
+
 class _ExtraParam(nn.Module):
     def __init__(self):
         super().__init__()
