@@ -153,8 +153,9 @@ def bench_brp(rows, hidden, repeats, n=5, max_delta=0.1, eps=5e-3):
 
 def bench_throughput(rows, hidden, batch, n_updates, workers, threads):
     """Gradient updates per second of lambda = 5 learners for one generation's training."""
-    args = bel.parse_args(["--hidden", ",".join(map(str, hidden)), "--batch-size", str(batch),
-                           "--workers", str(workers), "--threads", str(threads), "--max-episode-steps", "20"])
+    args = bel.parse_args(["--hidden", ",".join(map(str, hidden)), "--batch-size", str(batch), "--workers", str(workers),
+                           "--max-episode-steps", "20"] + (["--threads", str(threads)] if threads else []))
+    threads = threads or max(1, os.cpu_count() // workers)  # bel.py's default
     torch.set_num_threads(threads)
     buffer = ReplayBuffer(OBS, ACT, len(rows))
     buffer.extend(rows)
@@ -198,7 +199,7 @@ def main():
     t_ours, t_ref = bench_update(rows, hidden, batch, block=10 if quick else 50, repeats=3 if quick else 10)
     t_brp, within = bench_brp(rows, (256, 256), repeats=3 if quick else 20)
     k = 20 if quick else 1000
-    thr = {(w, t): bench_throughput(rows, hidden, batch, k, w, t) for w, t in ((0, 1), (0, cores), (2, 1))}
+    thr = {(w, t): bench_throughput(rows, hidden, batch, k, w, t) for w, t in ((0, 1), (0, cores), (2, None))}
     wall, in_updates = quiet(bench_run, run_argv) if quick else bench_run(run_argv)
     outside = 1 - in_updates / wall
     best = max(thr.values())
@@ -215,7 +216,7 @@ def main():
           f"{100 * within:.0f}% | <= 0.2 s; 100% |")
     base = thr[(0, 1)]
     for (w, t), v in thr.items():
-        label = f"--workers {w} --threads {t}"
+        label = f"--workers {w} --threads {t}" if t else f"--workers {w} (default threads)"
         print(f"| 3. training throughput, lambda 5, {label} | {v:.0f} updates/s ({v / base:.2f}x) |"
               f"{' >= 1.8x' if w == 2 else ''} |")
     print(f"| 4. share of wall time outside updates, `bel.py {' '.join(run_argv)}` | {100 * outside:.1f}% "

@@ -1204,7 +1204,7 @@ def test_bench_quick_runs_to_the_end():
                           timeout=240)
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = [line for line in proc.stdout.splitlines() if line.startswith("| ")]
-    assert [line.split(".")[0] for line in lines[2:]] == ["| 1", "| 2", "| 3", "| 3", "| 3", "| 4", "| 5"]
+    assert [line.split(".")[0] for line in lines[1:]] == ["| 1", "| 2", "| 3", "| 3", "| 3", "| 4", "| 5"]
 
 
 def test_play_video_writes_a_gif_or_says_why(first_run, tmp_path):
