@@ -151,8 +151,8 @@ def bench_brp(rows, hidden, repeats, n=5, max_delta=0.1, eps=5e-3):
     return statistics.median(times), hits / total
 
 
-def bench_throughput(rows, hidden, batch, n_updates, workers, threads):
-    """Gradient updates per second of lambda = 5 learners for one generation's training."""
+def bench_throughput(rows, hidden, batch, n_updates, workers, threads, repeats):
+    """Gradient updates per second of lambda = 5 learners training n_updates each (median of repeats)."""
     args = bel.parse_args(["--hidden", ",".join(map(str, hidden)), "--batch-size", str(batch), "--workers", str(workers),
                            "--max-episode-steps", "20"] + (["--threads", str(threads)] if threads else []))
     threads = threads or max(1, os.cpu_count() // workers)  # bel.py's default
@@ -166,9 +166,12 @@ def bench_throughput(rows, hidden, batch, n_updates, workers, threads):
             jobs = [{"actor": None, "center": None, "btt_target": None, "n_updates": k}] * args.n_offspring
             return pool.call("step", jobs) if pool else [o.step(job) for o, job in zip(local, jobs)]
         generation(5)  # start-up: process spawn, first allocations
-        t = time.perf_counter()
-        generation(n_updates)
-        return args.n_offspring * n_updates / (time.perf_counter() - t)
+        rates = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            generation(n_updates)
+            rates.append(args.n_offspring * n_updates / (time.perf_counter() - t))
+        return statistics.median(rates)
     finally:
         if pool:
             pool.close()
@@ -198,8 +201,8 @@ def main():
 
     t_ours, t_ref = bench_update(rows, hidden, batch, block=10 if quick else 50, repeats=3 if quick else 10)
     t_brp, within = bench_brp(rows, (256, 256), repeats=3 if quick else 20)
-    k = 20 if quick else 1000
-    thr = {(w, t): bench_throughput(rows, hidden, batch, k, w, t) for w, t in ((0, 1), (0, cores), (2, None))}
+    k, repeats = (20, 1) if quick else (400, 3)
+    thr = {(w, t): bench_throughput(rows, hidden, batch, k, w, t, repeats) for w, t in ((0, 1), (0, cores), (2, None))}
     wall, in_updates = quiet(bench_run, run_argv) if quick else bench_run(run_argv)
     outside = 1 - in_updates / wall
     best = max(thr.values())
