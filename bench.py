@@ -1,7 +1,7 @@
 """Where BEL's time goes on this machine, measured side by side.
 
-    python bench.py           the table for the README (about six minutes on 2 cores)
-    python bench.py --quick   the same table at small sizes, in well under a minute (for the tests)
+    python bench.py           the table for the README (about four minutes on 2 cores)
+    python bench.py --quick   the same table at small sizes, in about 15 seconds (for the tests)
 
 1. one TD3 update, ours (td3.py) against a plain Fujimoto-style reference written below, one thread
 2. BRP for 5 offspring: median time and the share of offspring within eps of their target
