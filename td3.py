@@ -196,7 +196,11 @@ def main(argv=None):
 
     p = argparse.ArgumentParser(description="TD3 baseline (Fujimoto et al. 2018, published defaults)",
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.error = bel._usage_exit
+
+    def usage_error(message):
+        raise bel.UsageError(f"{message} (see python td3.py --help)")
+
+    p.error = usage_error
     p.add_argument("--env", default="HalfCheetah-v4")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--total-steps", type=int, default=1_000_000)
