@@ -137,15 +137,6 @@ def test_sensitivity_matches_brute_force_on_random_mlps(seed, depth, act, final_
     torch.testing.assert_close(got.double(), expected, rtol=1e-10, atol=1e-12)
 
 
-def test_sensitivity_matches_brute_force_on_td3_actor():
-    """Eq. 5 on td3.Actor, whose tanh output is scaled and offset by buffers."""
-    torch.manual_seed(3)
-    actor = td3.Actor(4, 3, np.array([-2.0, 0.0, -0.5]), np.array([1.0, 3.0, 0.5]), (6, 5)).double()
-    states = torch.randn(6, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
-    torch.testing.assert_close(brp.sensitivity(actor, states).double(),
-                               brute_force_sensitivity(actor, states), rtol=1e-10, atol=1e-12)
-
-
 class _OutOfOrder(nn.Module):
     """Layers registered in another order than the forward pass applies them."""
 
@@ -158,10 +149,17 @@ class _OutOfOrder(nn.Module):
         return self.second(torch.tanh(self.first(x)))
 
 
-def test_sensitivity_does_not_depend_on_registration_order():
-    """Eq. 5 for a module whose nn.Linear layers are registered out of forward order."""
-    actor = _OutOfOrder().double()
-    states = torch.randn(6, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+def _td3_actor():
+    torch.manual_seed(3)
+    return td3.Actor(4, 3, np.array([-2.0, 0.0, -0.5]), np.array([1.0, 3.0, 0.5]), (6, 5))
+
+
+@pytest.mark.parametrize("make, in_dim", [(_td3_actor, 4), (_OutOfOrder, 5)], ids=["td3_actor", "out_of_order"])
+def test_sensitivity_matches_brute_force_on_other_modules(make, in_dim):
+    """Eq. 5 on td3.Actor (tanh output scaled and offset by buffers) and on a module whose
+    nn.Linear layers are registered out of forward order."""
+    actor = make().double()
+    states = torch.randn(6, in_dim, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
     torch.testing.assert_close(brp.sensitivity(actor, states).double(),
                                brute_force_sensitivity(actor, states), rtol=1e-10, atol=1e-12)
 
