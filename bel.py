@@ -267,12 +267,22 @@ def vector_to_module(vector, like):
     return module
 
 
+def set_threads(threads):
+    """This process's torch threads, with subnormal floats flushed to zero. Adam's moments of units
+    that get no gradient decay through the subnormal range, where each CPU operation on them is
+    many times slower: on bench.py's data a TD3 update slowed by 12% over 4k updates without the
+    flush. Only threads started after the flush inherit it, so call this before any parallel op."""
+    torch.set_flush_denormal(True)
+    torch.set_num_threads(threads)
+
+
 def worker_main(args, indices, buffer, conn):
     """A worker process: keeps offspring `indices` for the whole run and calls their methods on request."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
     # If the main process dies (even by kill -9), exit at once rather than finish a long training call.
     parent = multiprocessing.parent_process()
     threading.Thread(target=lambda: (mp_connection.wait([parent.sentinel]), os._exit(1)), daemon=True).start()
+    set_threads(1)  # before any torch op; each call says how many threads it gets
     offspring = {i: Offspring(args, i, buffer) for i in indices}
     while True:
         try:
@@ -282,7 +292,7 @@ def worker_main(args, indices, buffer, conn):
         if message is None:
             return
         buffer.size, method, threads, calls = message
-        torch.set_num_threads(threads)
+        set_threads(threads)
         results = {}
         for i, arg in calls.items():
             try:
@@ -477,7 +487,7 @@ def run(args):
     n = args.n_offspring
     n_workers = min(args.workers, n)
     threads = args.threads or max(1, (os.cpu_count() or 1) // max(n_workers, 1))
-    torch.set_num_threads(threads)
+    set_threads(threads)
     algo = "td3-ensemble" if args.ensemble else "bel"
     seeds = stream_seeds(args.seed, n)[4 * n:]
     warmup_env, eval_env = make_env(args.env, args.max_episode_steps), make_env(args.env, args.max_episode_steps)

@@ -13,6 +13,7 @@ import argparse
 import contextlib
 import copy
 import csv
+import functools
 import os
 import platform
 import statistics
@@ -109,7 +110,7 @@ def random_transitions(n, seed=0):
 
 def bench_update(rows, hidden, batch, block, repeats):
     """Seconds per update, ours and the reference, alternating blocks in one process, one thread."""
-    torch.set_num_threads(1)
+    bel.set_threads(1)
     buffer = ReplayBuffer(OBS, ACT, len(rows))
     buffer.extend(rows)
     obs, action, reward, next_obs, terminated = (x.numpy() for x in torch.split(rows, buffer.columns, dim=1))
@@ -134,7 +135,7 @@ def bench_update(rows, hidden, batch, block, repeats):
 
 def bench_brp(rows, hidden, repeats, n=5, max_delta=0.1, eps=5e-3):
     """Median seconds for Algorithm 1 with n offspring, and the share within eps (checked here)."""
-    torch.set_num_threads(1)
+    bel.set_threads(1)
     times, hits, total = [], 0, 0
     for rep in range(repeats):
         torch.manual_seed(rep)
@@ -151,29 +152,44 @@ def bench_brp(rows, hidden, repeats, n=5, max_delta=0.1, eps=5e-3):
     return statistics.median(times), hits / total
 
 
-def bench_throughput(rows, hidden, batch, n_updates, workers, threads, repeats):
-    """Gradient updates per second of lambda = 5 learners training n_updates each (median of repeats)."""
-    args = bel.parse_args(["--hidden", ",".join(map(str, hidden)), "--batch-size", str(batch), "--workers", str(workers),
-                           "--max-episode-steps", "20"] + (["--threads", str(threads)] if threads else []))
-    threads = threads or max(1, os.cpu_count() // workers)  # bel.py's default
-    torch.set_num_threads(threads)
+def bench_throughput(rows, hidden, batch, n_updates, repeats):
+    """Gradient updates per second of one generation (lambda = 5 learners, n_updates each) for
+    --workers 0 on one thread, --workers 0 on all threads and --workers 2 with bel.py's default
+    threads. The three take turns, generation by generation, so a slow spell of the machine hits
+    all three alike. Returns {config: (median rate, median ratio to one thread in the same turn)}."""
+    configs = [(0, 1), (0, os.cpu_count()), (2, None)]
     buffer = ReplayBuffer(OBS, ACT, len(rows))
     buffer.extend(rows)
-    pool = bel.WorkerPool(args, workers, buffer, threads) if workers else None
-    local = None if pool else [bel.Offspring(args, i, buffer) for i in range(args.n_offspring)]
+    runners, pools = {}, []
     try:
-        def generation(k):
-            jobs = [{"actor": None, "center": None, "btt_target": None, "n_updates": k}] * args.n_offspring
-            return pool.call("step", jobs) if pool else [o.step(job) for o, job in zip(local, jobs)]
-        generation(5)  # start-up: process spawn, first allocations
-        rates = []
-        for _ in range(repeats):
+        for workers, threads in configs:
+            args = bel.parse_args(["--hidden", ",".join(map(str, hidden)), "--batch-size", str(batch),
+                                   "--workers", str(workers), "--max-episode-steps", "20"]
+                                  + (["--threads", str(threads)] if threads else []))
+            if workers:
+                pools.append(bel.WorkerPool(args, workers, buffer, max(1, os.cpu_count() // workers)))
+                runners[workers, threads] = (1, functools.partial(pools[-1].call, "step"))
+            else:
+                local = [bel.Offspring(args, i, buffer) for i in range(args.n_offspring)]
+                runners[workers, threads] = (threads, lambda jobs, local=local: [o.step(j) for o, j in zip(local, jobs)])
+
+        def generation(config, k):
+            threads, step = runners[config]
+            bel.set_threads(threads)  # the main process's; workers set their own
             t = time.perf_counter()
-            generation(n_updates)
-            rates.append(args.n_offspring * n_updates / (time.perf_counter() - t))
-        return statistics.median(rates)
+            step([{"actor": None, "center": None, "btt_target": None, "n_updates": k}] * 5)
+            return 5 * k / (time.perf_counter() - t)
+
+        for config in configs:
+            generation(config, 5)  # start-up: first allocations
+        rates = {config: [] for config in configs}
+        for _ in range(repeats):
+            for config in configs:
+                rates[config].append(generation(config, n_updates))
+        base = rates[configs[0]]
+        return {c: (statistics.median(r), statistics.median(x / b for x, b in zip(r, base))) for c, r in rates.items()}
     finally:
-        if pool:
+        for pool in pools:
             pool.close()
 
 
@@ -192,6 +208,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="small sizes and few repeats, under a minute")
     quick = p.parse_args().quick
+    bel.set_threads(1)  # as bel.py does: subnormals flushed to zero before torch starts its threads
     hidden, batch = ((64, 64), 64) if quick else ((256, 256), 256)
     run_argv = (["--hidden", "64,64", "--batch-size", "64", "--total-steps", "1500", "--warmup-steps", "1000",
                  "--max-episode-steps", "100", "--eval-every", "1000", "--eval-episodes", "2"] if quick else
@@ -201,11 +218,11 @@ def main():
 
     t_ours, t_ref = bench_update(rows, hidden, batch, block=10 if quick else 50, repeats=3 if quick else 10)
     t_brp, within = bench_brp(rows, (256, 256), repeats=3 if quick else 20)
-    k, repeats = (20, 1) if quick else (400, 3)
-    thr = {(w, t): bench_throughput(rows, hidden, batch, k, w, t, repeats) for w, t in ((0, 1), (0, cores), (2, None))}
+    k, repeats = (20, 1) if quick else (300, 7)
+    thr = bench_throughput(rows, hidden, batch, k, repeats)
     wall, in_updates = quiet(bench_run, run_argv) if quick else bench_run(run_argv)
     outside = 1 - in_updates / wall
-    best = max(thr.values())
+    best = max(rate for rate, _ in thr.values())
     n_updates_1m = 5 * (1_000_000 - 10_000)
     hours = n_updates_1m / best / (1 - outside) / 3600
 
@@ -217,11 +234,14 @@ def main():
           f" = **{t_ours / t_ref:.2f}** | <= 0.9 |")
     print(f"| 2. BRP, 5 offspring, 256-256, 256 states: median time; within eps | {t_brp:.3f} s; "
           f"{100 * within:.0f}% | <= 0.2 s; 100% |")
-    base = thr[(0, 1)]
-    for (w, t), v in thr.items():
+    for (w, t), (rate, ratio) in thr.items():
         label = f"--workers {w} --threads {t}" if t else f"--workers {w} (default threads)"
-        print(f"| 3. training throughput, lambda 5, {label} | {v:.0f} updates/s ({v / base:.2f}x) |"
+        print(f"| 3. training throughput, lambda 5, {label} | {rate:.0f} updates/s ({ratio:.2f}x) |"
               f"{' >= 1.8x' if w == 2 else ''} |")
+    if cores == 2:  # each worker has one thread; the fifth offspring trains alone on both
+        gain = thr[(0, cores)][1]
+        print(f"| 3. ceiling of --workers 2: 5 / (2 + 1 / {gain:.2f}), the two-thread gain above | "
+              f"{5 / (2 + 1 / gain):.2f}x | |")
     print(f"| 4. share of wall time outside updates, `bel.py {' '.join(run_argv)}` | {100 * outside:.1f}% "
           f"({wall:.0f} s wall) | <= 10% |")
     print(f"| 5. expected 1M-step run at {size} ({n_updates_1m / 1e6:.2f}M updates at the best throughput) |"

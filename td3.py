@@ -226,8 +226,7 @@ def main(argv=None):
     except bel.UsageError as e:
         print(f"td3.py: error: {e}", file=sys.stderr)
         sys.exit(2)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    bel.set_threads(args.threads or torch.get_num_threads())
     env_seed, eval_seed, init_seed, train_seed = bel.stream_seeds(args.seed, 0)
     torch.manual_seed(init_seed)
     gen = torch.Generator().manual_seed(train_seed)  # random start actions, exploration, minibatches

@@ -882,6 +882,15 @@ def test_same_seed_same_run(first_run, tmp_path):
     assert [r["return_mean"] for r in read_eval(other)] != [r["return_mean"] for r in read_eval(first_run)]
 
 
+@pytest.mark.parametrize("flush", [False, True])
+def test_set_threads_flushes_subnormals_on_every_thread(flush):
+    """bel.set_threads flushes subnormal floats to zero on all of torch's threads (IEEE: 1e-39 * 1 = 1e-39)."""
+    setup = "bel.set_threads(2)" if flush else "torch.set_num_threads(2)"
+    code = f"import torch, bel; {setup}; x = torch.full((1 << 20,), 1e-39); print(int((x * 1.0).count_nonzero()))"
+    proc = subprocess.run([sys.executable, "-c", code], cwd=HERE, capture_output=True, text=True, timeout=120)
+    assert int(proc.stdout) == (0 if flush else 1 << 20), proc.stderr[-2000:]
+
+
 def test_workers_give_the_sequential_run(tmp_path):
     """--workers 2 gives the --workers 0 run: same returns, same center (to 1e-6). lambda = 3, so one
     worker holds two offspring and runs its surplus one on both threads."""
@@ -1202,7 +1211,8 @@ def test_bench_quick_runs_to_the_end():
                           timeout=240)
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = [line for line in proc.stdout.splitlines() if line.startswith("| ")]
-    assert [line.split(".")[0] for line in lines[1:]] == ["| 1", "| 2", "| 3", "| 3", "| 3", "| 4", "| 5"]
+    ceiling = ["| 3"] if os.cpu_count() == 2 else []  # the --workers 2 ceiling row, for 2 cores only
+    assert [line.split(".")[0] for line in lines[1:]] == ["| 1", "| 2", "| 3", "| 3", "| 3", *ceiling, "| 4", "| 5"]
 
 
 def test_play_video_writes_a_gif_or_says_why(first_run, tmp_path):
