@@ -1,11 +1,12 @@
 """Where BEL's time goes on this machine, measured side by side.
 
-    python bench.py           the table for the README (about four minutes on 2 cores)
+    python bench.py           the table for the README (about five minutes on 2 cores)
     python bench.py --quick   the same table at small sizes, in about 15 seconds (for the tests)
 
 1. one TD3 update, ours (td3.py) against a plain Fujimoto-style reference written below, one thread
 2. BRP for 5 offspring: median time and the share of offspring within eps of their target
-3. training throughput of one generation (lambda = 5) in gradient updates per second
+3. training throughput of one generation (lambda = 5) in gradient updates per second, and the
+   ceiling that owning 5 offspring in 2 workers puts on --workers 2
 4. the share of a short full run's wall time spent outside gradient updates
 5. from these, the expected wall time of a 1M-step run
 """
