@@ -313,14 +313,19 @@ class WorkerPool:
         self.buffer, self.workers = buffer, []
         # Workers inherit an ignored SIGINT, so a Ctrl-C during their start-up reaches the main process only.
         previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        for w in range(n_workers):
-            indices = list(range(w, args.n_offspring, n_workers))
-            conn, child_conn = ctx.Pipe()
-            proc = ctx.Process(target=worker_main, args=(args, indices, buffer, child_conn), daemon=True)
-            proc.start()
-            child_conn.close()
-            self.workers.append((proc, conn, indices))
-        signal.signal(signal.SIGINT, previous)
+        try:
+            for w in range(n_workers):
+                indices = list(range(w, args.n_offspring, n_workers))
+                conn, child_conn = ctx.Pipe()
+                proc = ctx.Process(target=worker_main, args=(args, indices, buffer, child_conn), daemon=True)
+                proc.start()
+                child_conn.close()
+                self.workers.append((proc, conn, indices))
+        except BaseException:
+            self.close()  # the workers started so far
+            raise
+        finally:
+            signal.signal(signal.SIGINT, previous)
         # When lambda is not a multiple of N, the first lambda % N workers hold one offspring more.
         # Those run in a second round, when the other workers are idle; unless --threads was
         # given, on the idle workers' threads too.

@@ -1,7 +1,7 @@
 """Where BEL's time goes on this machine, measured side by side.
 
     python bench.py           the table for the README (about five minutes on 2 cores)
-    python bench.py --quick   the same table at small sizes, in about 15 seconds (for the tests)
+    python bench.py --quick   the same table at small sizes, in about 11 seconds (for the tests)
 
 1. one TD3 update, ours (td3.py) against a plain Fujimoto-style reference written below, one thread
 2. BRP for 5 offspring: median time and the share of offspring within eps of their target
@@ -158,31 +158,32 @@ def bench_throughput(rows, hidden, batch, n_updates, repeats):
     --workers 0 on one thread, --workers 0 on all threads and --workers 2 with bel.py's default
     threads. The three take turns, generation by generation, so a slow spell of the machine hits
     all three alike. Returns {config: (median rate, median ratio to one thread in the same turn)}."""
-    configs = [(0, 1), (0, os.cpu_count()), (2, None)]
+    configs = list(dict.fromkeys([(0, 1), (0, os.cpu_count()), (2, None)]))  # one core: (0, 1) once
+    n = 5
     buffer = ReplayBuffer(OBS, ACT, len(rows))
     buffer.extend(rows)
     runners, pools = {}, []
     try:
         for workers, threads in configs:
-            args = bel.parse_args(["--hidden", ",".join(map(str, hidden)), "--batch-size", str(batch),
-                                   "--workers", str(workers), "--max-episode-steps", "20"]
+            args = bel.parse_args(["--n-offspring", str(n), "--hidden", ",".join(map(str, hidden)),
+                                   "--batch-size", str(batch), "--workers", str(workers), "--max-episode-steps", "20"]
                                   + (["--threads", str(threads)] if threads else []))
             if workers:
                 pools.append(bel.WorkerPool(args, workers, buffer, max(1, os.cpu_count() // workers)))
                 runners[workers, threads] = (1, functools.partial(pools[-1].call, "step"))
             else:
-                local = [bel.Offspring(args, i, buffer) for i in range(args.n_offspring)]
+                local = [bel.Offspring(args, i, buffer) for i in range(n)]
                 runners[workers, threads] = (threads, lambda jobs, local=local: [o.step(j) for o, j in zip(local, jobs)])
 
         def generation(config, k):
             threads, step = runners[config]
             bel.set_threads(threads)  # the main process's; workers set their own
             t = time.perf_counter()
-            step([{"actor": None, "center": None, "btt_target": None, "n_updates": k}] * 5)
-            return 5 * k / (time.perf_counter() - t)
+            step([{"actor": None, "center": None, "btt_target": None, "n_updates": k}] * n)
+            return n * k / (time.perf_counter() - t)
 
         for config in configs:
-            generation(config, 5)  # start-up: first allocations
+            generation(config, 5)  # start-up: the workers' spawn, first allocations
         rates = {config: [] for config in configs}
         for _ in range(repeats):
             for config in configs:

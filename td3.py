@@ -4,6 +4,9 @@ Critic: eq. 3 with TD3's three tricks (twin critics and the smaller target Q, ta
 updated by polyak averaging, clipped noise on the target action). Actor: eq. 4, or eq. 8 (BTT,
 section 4.3) when a center and a target divergence are given. Defaults are the authors' BEL
 settings: lr 1e-3, the actor updated at every critic step, polyak 0.005.
+
+On the CPU, call torch.set_flush_denormal(True) before torch starts its threads, as bel.py does
+(bel.set_threads): Adam's moments decay into subnormal floats, which slow the update by up to 12%.
 """
 import copy
 import math

@@ -37,6 +37,8 @@ import recombine
 import td3
 from td3 import Actor
 
+bel.set_threads(torch.get_num_threads())  # as bel.py and td3.py do first: in-process runs below flush subnormals too
+
 
 # ----------------------------------------------------------------------------------------------
 # Helpers (independent reference computations)
@@ -1211,8 +1213,10 @@ def test_bench_quick_runs_to_the_end():
                           timeout=240)
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = [line for line in proc.stdout.splitlines() if line.startswith("| ")]
-    ceiling = ["| 3"] if os.cpu_count() == 2 else []  # the --workers 2 ceiling row, for 2 cores only
-    assert [line.split(".")[0] for line in lines[1:]] == ["| 1", "| 2", "| 3", "| 3", "| 3", *ceiling, "| 4", "| 5"]
+    cores = os.cpu_count()
+    # one throughput row per distinct configuration, and the --workers 2 ceiling on 2 cores
+    throughput = ["| 3"] * ((3 if cores > 1 else 2) + (cores == 2))
+    assert [line.split(".")[0] for line in lines[1:]] == ["| 1", "| 2", *throughput, "| 4", "| 5"]
 
 
 def test_play_video_writes_a_gif_or_says_why(first_run, tmp_path):
