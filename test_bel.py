@@ -884,13 +884,20 @@ def test_same_seed_same_run(first_run, tmp_path):
     assert [r["return_mean"] for r in read_eval(other)] != [r["return_mean"] for r in read_eval(first_run)]
 
 
-@pytest.mark.parametrize("flush", [False, True])
-def test_set_threads_flushes_subnormals_on_every_thread(flush):
-    """bel.set_threads flushes subnormal floats to zero on all of torch's threads (IEEE: 1e-39 * 1 = 1e-39)."""
-    setup = "bel.set_threads(2)" if flush else "torch.set_num_threads(2)"
-    code = f"import torch, bel; {setup}; x = torch.full((1 << 20,), 1e-39); print(int((x * 1.0).count_nonzero()))"
+@pytest.mark.parametrize("setup, flushed", [
+    ("torch.set_num_threads(2)", False),
+    ("bel.set_threads(2)", True),
+    # a flush after torch's threads exist reaches the calling thread only: this test sees every thread
+    ("torch.set_num_threads(2); torch.ones(1 << 20).mul_(2); bel.set_threads(2)", False),
+])
+def test_set_threads_flushes_subnormals_on_every_thread(setup, flushed):
+    """bel.set_threads flushes subnormal floats to zero on all of torch's threads. The input is the
+    smallest subnormal (bit pattern 1), made without float arithmetic; IEEE gives x * 1 = x."""
+    code = (f"import torch, bel; {setup}; x = torch.ones(1 << 20, dtype=torch.int32).view(torch.float32); "
+            "print(int((x * 1.0).count_nonzero()))")
     proc = subprocess.run([sys.executable, "-c", code], cwd=HERE, capture_output=True, text=True, timeout=120)
-    assert int(proc.stdout) == (0 if flush else 1 << 20), proc.stderr[-2000:]
+    nonzero = int(proc.stdout)
+    assert (nonzero == 0) if flushed else (nonzero > 0), proc.stderr[-2000:]
 
 
 def test_workers_give_the_sequential_run(tmp_path):
