@@ -4,7 +4,8 @@ Section 4.1 and Figure 1, with the loop structure of the authors' code:
 
     warm-up   uniformly random actions into one replay buffer shared by all offspring
     repeat
-      train     every offspring's TD3 learner (persistent twin critics), eq. 8 once a center exists
+      train     every offspring's TD3 learner (persistent twin critics), eq. 8 once a center exists;
+                the lambda learners are one batched program (td3.TD3 with n = lambda)
       roll out  one noisy episode per offspring into the buffer; its return is its fitness
       tell      once enough gradient steps are done: recombine by fitness rank -> new center
       ask       BRP (Algorithm 1) -> new offspring actors, and new BTT targets
@@ -18,23 +19,20 @@ import copy
 import csv
 import json
 import math
-import multiprocessing
 import os
 import platform
 import signal
 import sys
-import threading
 import time
-from multiprocessing import connection as mp_connection
 from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
 import torch
-from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
 import delayed_env  # noqa: F401  (registers DelayedHalfCheetah-v4/-v5)
 from brp import brp, divergence, stratified_targets
+from btt import btt_loss
 from recombine import distill, recombine
 from td3 import TD3, Actor, ReplayBuffer, transition_rows
 
@@ -84,8 +82,7 @@ def build_parser():
     p.add_argument("--buffer-size", type=int, default=1_000_000)
     p.add_argument("--brp-states", type=int, default=256, help="buffer states on which BRP measures divergence")
     p.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
-    p.add_argument("--workers", type=int, default=0, help="processes that train the offspring (0: all in this one; at most lambda)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads per process (default: cores / workers; 1 is reproducible)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     p.add_argument("--out", default="runs", help="folder for run directories")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue RUN_DIR from its last checkpoint, with its config")
@@ -96,7 +93,7 @@ def build_parser():
 
 
 # With --resume the run's own config.json decides everything but where and how fast it runs.
-RESUME_OPTIONS = {"--resume", "--workers", "--threads"}
+RESUME_OPTIONS = {"--resume", "--threads"}
 
 
 def parse_args(argv=None):
@@ -108,7 +105,7 @@ def parse_args(argv=None):
             raise UsageError(f"--resume takes its settings from RUN_DIR/config.json; drop {', '.join(extra)}")
         cfg = load_config(args.resume)
         given = {a.split("=")[0] for a in argv if a.startswith("--")}
-        keep = {"resume": args.resume, **{k: getattr(args, k) for k in ("workers", "threads") if f"--{k}" in given}}
+        keep = {"resume": args.resume, **({"threads": args.threads} if "--threads" in given else {})}
         args = build_parser().parse_args([])
         vars(args).update({k: v for k, v in cfg.items() if k in vars(args)})
         vars(args).update(keep)
@@ -123,10 +120,6 @@ def parse_args(argv=None):
     for name in ("sigma", "lr"):
         if not getattr(args, name) > 0:
             raise UsageError(f"--{name} must be > 0, got {getattr(args, name)}")
-    if args.workers < 0:
-        raise UsageError(f"--workers must be >= 0 (0 trains in this process), got {args.workers}")
-    if args.workers > 0 and args.device != "cpu":
-        raise UsageError("--workers runs on the CPU; use --workers 0 with --device cuda")
     if args.threads is not None and args.threads < 1:
         raise UsageError(f"--threads must be at least 1, got {args.threads}")
     if args.max_episode_steps is not None and args.max_episode_steps < 1:
@@ -198,73 +191,14 @@ def evaluate(env, actor, episodes):
 
 
 def stream_seeds(seed, n_offspring):
-    """Independent 32-bit seeds from one run seed: 4 per offspring (init, minibatches and target
-    noise, exploration noise, env resets), then 4 for the main process (center init, warm-up env,
-    evaluation env, warm-up actions / BRP / BTT targets)."""
-    return [int(s) for s in np.random.SeedSequence(seed).generate_state(4 * n_offspring + 4)]
+    """Independent 32-bit seeds from one run seed: 2 per offspring (exploration noise, env resets),
+    then 5 more (network init, minibatches and target noise, warm-up env, evaluation env, and the
+    main stream: warm-up actions, BRP, BTT targets, distillation)."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(2 * n_offspring + 5)]
 
 
 def env_rng(env):
     return env.unwrapped.np_random.bit_generator
-
-
-class Offspring:
-    """What offspring i keeps for the whole run, wherever it runs: its TD3 learner (critics
-    included), its env and its own random streams, all made from the run seed alone."""
-
-    def __init__(self, args, i, buffer):
-        init_seed, train_seed, noise_seed, env_seed = stream_seeds(args.seed, args.n_offspring)[4 * i:4 * i + 4]
-        self.index, self.buffer, self.expl_noise = i, buffer, args.expl_noise
-        self.env = make_env(args.env, args.max_episode_steps)
-        self.env.reset(seed=env_seed)
-        space = self.env.action_space
-        torch.manual_seed(init_seed)
-        self.learner = TD3(self.env.observation_space.shape[0], space.shape[0], space.low, space.high, args.hidden,
-                           lr=args.lr, gamma=args.gamma, tau=args.tau, batch_size=args.batch_size,
-                           alpha=args.alpha, sigma=args.sigma, device=args.device)
-        self.train_gen = torch.Generator(args.device).manual_seed(train_seed)
-        self.noise_gen = torch.Generator().manual_seed(noise_seed)
-
-    def step(self, job):
-        """One iteration of this offspring: take its new actor if any, train, roll out one episode.
-
-        job: {"actor": flat parameters of a new actor or None, "center": the center's or None,
-        "btt_target": float or None, "n_updates": int}. Returns its fitness, episode length,
-        transitions, trained actor parameters and loss statistics.
-        """
-        learner = self.learner
-        if job["actor"] is not None:
-            learner.set_actor(vector_to_module(job["actor"], learner.actor))
-        center = None if job["center"] is None else vector_to_module(job["center"], learner.actor)
-        t = time.perf_counter()
-        stats = learner.train(self.buffer, job["n_updates"], center, job["btt_target"], self.train_gen)
-        stats["train_seconds"] = time.perf_counter() - t
-        ret, length, rows = rollout(self.env, learner.actor, self.expl_noise, self.noise_gen)
-        actor = parameters_to_vector(learner.actor.parameters()).detach().clone()
-        return {"return": ret, "length": length, "rows": rows, "actor": actor, "stats": stats}
-
-    def state(self, _=None):
-        """Everything needed to continue exactly: networks, optimisers, counters, random streams."""
-        L = self.learner
-        nets = ("actor", "actor_target", "critic", "critic_target", "actor_opt", "critic_opt")
-        return {**{k: copy.deepcopy(getattr(L, k).state_dict()) for k in nets}, "n_updates": L.n_updates,
-                "train_gen": self.train_gen.get_state(), "noise_gen": self.noise_gen.get_state(),
-                "env_rng": env_rng(self.env).state}
-
-    def load(self, state):
-        L = self.learner
-        for k in ("actor", "actor_target", "critic", "critic_target", "actor_opt", "critic_opt"):
-            getattr(L, k).load_state_dict(state[k])
-        L.n_updates = state["n_updates"]
-        self.train_gen.set_state(state["train_gen"])
-        self.noise_gen.set_state(state["noise_gen"])
-        env_rng(self.env).state = state["env_rng"]
-
-
-def vector_to_module(vector, like):
-    module = copy.deepcopy(like)
-    vector_to_parameters(vector.to(next(like.parameters()).device), module.parameters())
-    return module
 
 
 def set_threads(threads):
@@ -274,120 +208,6 @@ def set_threads(threads):
     flush. Only threads started after the flush inherit it, so call this before any parallel op."""
     torch.set_flush_denormal(True)
     torch.set_num_threads(threads)
-
-
-def worker_main(args, indices, buffer, conn):
-    """A worker process: keeps offspring `indices` for the whole run and calls their methods on request."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle
-    # If the main process dies (even by kill -9), exit at once rather than finish a long training call.
-    parent = multiprocessing.parent_process()
-    threading.Thread(target=lambda: (mp_connection.wait([parent.sentinel]), os._exit(1)), daemon=True).start()
-    set_threads(1)  # before any torch op; each call says how many threads it gets
-    offspring = {i: Offspring(args, i, buffer) for i in indices}
-    while True:
-        try:
-            message = conn.recv()
-        except (EOFError, OSError, KeyboardInterrupt):
-            return  # the main process is gone
-        if message is None:
-            return
-        buffer.size, method, threads, calls = message
-        set_threads(threads)
-        results = {}
-        for i, arg in calls.items():
-            try:
-                results[i] = getattr(offspring[i], method)(arg)
-            except Exception as e:
-                conn.send(("error", f"offspring {i} failed in its worker: {type(e).__name__}: {e}"))
-                return
-        conn.send(("ok", results))
-
-
-class WorkerPool:
-    """--workers N: offspring i lives in worker i % N for the whole run. The replay buffer is in
-    shared memory, so workers sample it in place; the main process alone writes to it."""
-
-    def __init__(self, args, n_workers, buffer, threads):
-        ctx = torch.multiprocessing.get_context("spawn")
-        buffer.data.share_memory_()
-        self.buffer, self.workers = buffer, []
-        # Workers inherit an ignored SIGINT, so a Ctrl-C during their start-up reaches the main process only.
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        try:
-            for w in range(n_workers):
-                indices = list(range(w, args.n_offspring, n_workers))
-                conn, child_conn = ctx.Pipe()
-                proc = ctx.Process(target=worker_main, args=(args, indices, buffer, child_conn), daemon=True)
-                proc.start()
-                child_conn.close()
-                self.workers.append((proc, conn, indices))
-        except BaseException:
-            self.close()  # the workers started so far
-            raise
-        finally:
-            signal.signal(signal.SIGINT, previous)
-        # When lambda is not a multiple of N, the first lambda % N workers hold one offspring more.
-        # Those run in a second round, when the other workers are idle; unless --threads was
-        # given, on the idle workers' threads too.
-        base, extra = divmod(args.n_offspring, n_workers)
-        self.rounds = [(threads, [idx[:base] for _, _, idx in self.workers])]
-        if extra:
-            wide = threads if args.threads else threads * n_workers // extra
-            self.rounds.append((wide, [idx[base:] for _, _, idx in self.workers]))
-
-    def call(self, method, args):
-        """Offspring.<method>(args[i]) for every offspring i, in the workers; results in offspring order."""
-        results = {}
-        for threads, round_indices in self.rounds:
-            waiting = {}
-            for (proc, conn, _), indices in zip(self.workers, round_indices):
-                if indices:
-                    try:
-                        conn.send((self.buffer.size, method, threads, {i: args[i] for i in indices}))
-                    except OSError:  # it died between calls
-                        raise RunError(self.death(proc, indices)) from None
-                    waiting[conn] = (proc, indices)
-            results.update(self.collect(waiting))
-        return [results[i] for i in range(len(args))]
-
-    def collect(self, waiting):
-        """Each waiting worker's results; a worker's error or death ends the run."""
-        results = {}
-        while waiting:
-            ready = mp_connection.wait(list(waiting) + [proc.sentinel for proc, _ in waiting.values()])
-            for conn, (proc, indices) in list(waiting.items()):
-                if conn in ready:
-                    try:
-                        status, payload = conn.recv()
-                    except (EOFError, OSError):
-                        status, payload = "error", None
-                    if status == "ok":
-                        results.update(payload)
-                        del waiting[conn]
-                        continue
-                    raise RunError(payload or self.death(proc, indices))
-                if proc.sentinel in ready:
-                    raise RunError(self.death(proc, indices))
-        return results
-
-    @staticmethod
-    def death(proc, indices):
-        proc.join(1)
-        code = proc.exitcode
-        cause = f"killed by {signal.Signals(-code).name}" if code is not None and code < 0 else f"exit code {code}"
-        return f"the worker of offspring {', '.join(map(str, indices))} died ({cause})"
-
-    def close(self):
-        for proc, conn, _ in self.workers:
-            try:
-                conn.send(None)
-            except (BrokenPipeError, OSError):
-                pass
-        for proc, _, _ in self.workers:
-            proc.join(2)
-            if proc.is_alive():
-                proc.kill()
-                proc.join()
 
 
 def make_run_dir(out, env_id, algo, seed):
@@ -460,67 +280,86 @@ def format_time(seconds):
     return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
 
 
-def check_finite(results, generation):
+def check_finite(stats, actors, returns, generation):
     """Stops the run at the first NaN or infinite loss, parameter or return, naming its offspring."""
-    for i, r in enumerate(results):
-        bad = [k for k, v in r["stats"].items() if not math.isfinite(v)]
-        bad += ["actor parameters"] if not torch.isfinite(r["actor"]).all() else []
-        bad += ["episode return"] if not math.isfinite(r["return"]) else []
+    for i, actor in enumerate(actors):
+        bad = [k for k, v in stats.items() if not math.isfinite(v[i])]
+        bad += ["actor parameters"] if not all(torch.isfinite(p).all() for p in actor.parameters()) else []
+        bad += ["episode return"] if not math.isfinite(returns[i]) else []
         if bad:
             raise RunError(f"generation {generation}, offspring {i}: {', '.join(bad)} not finite; "
                            f"stopped, the last good checkpoint stays")
+
+
+CHECKPOINT_FORMAT = 2  # 2: one batched learner for the population (1: one learner per offspring)
 
 
 def load_checkpoint(run_dir, args, obs_dim, act_dim):
     path = os.path.join(run_dir, "checkpoint.pt")
     try:
         ckpt = torch.load(path, weights_only=False)
-        loop = ckpt["loop"]
+        loop, meta = ckpt["loop"], ckpt.get("meta", {})
     except Exception as e:
         raise UsageError(f"cannot read the checkpoint {path} ({type(e).__name__}); the run cannot be resumed") from None
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise UsageError(f"the checkpoint {path} was written by an older bel.py (one learner per offspring); "
+                         "it cannot be resumed by this one, start a new run")
     want = {"env": args.env, "obs_dim": obs_dim, "act_dim": act_dim, "hidden": list(args.hidden),
             "n_offspring": args.n_offspring, "ensemble": args.ensemble}
-    got = {k: ckpt.get("meta", {}).get(k) for k in want}
+    got = {k: meta.get(k) for k in want}
     if got != want:
         diff = ", ".join(f"{k} {got[k]!r} != {want[k]!r}" for k in want if got[k] != want[k])
         raise UsageError(f"the checkpoint {path} does not match {run_dir}/config.json ({diff})")
     return ckpt, loop
 
 
+PROGRESS_SECONDS = 30  # a progress line at least this often while an iteration trains
+
+
 def run(args):
     """Runs (or with args.resume continues) BEL as `args` say; returns the run folder."""
     n = args.n_offspring
-    n_workers = min(args.workers, n)
-    threads = args.threads or max(1, (os.cpu_count() or 1) // max(n_workers, 1))
+    threads = args.threads or os.cpu_count() or 1
     set_threads(threads)
     algo = "td3-ensemble" if args.ensemble else "bel"
-    seeds = stream_seeds(args.seed, n)[4 * n:]
+    seeds = stream_seeds(args.seed, n)
+    init_seed, train_seed, warmup_seed, eval_seed, main_seed = seeds[2 * n:]
     warmup_env, eval_env = make_env(args.env, args.max_episode_steps), make_env(args.env, args.max_episode_steps)
-    warmup_env.reset(seed=seeds[1])
-    eval_env.reset(seed=seeds[2])
-    main_gen = torch.Generator().manual_seed(seeds[3])  # warm-up actions, BRP, BTT targets, distillation
+    warmup_env.reset(seed=warmup_seed)
+    eval_env.reset(seed=eval_seed)
+    # Offspring i's own env and exploration noise; the learner's minibatches and target noise.
+    envs = [make_env(args.env, args.max_episode_steps) for _ in range(n)]
+    for i, env in enumerate(envs):
+        env.reset(seed=seeds[2 * i + 1])
+    noise_gens = [torch.Generator().manual_seed(seeds[2 * i]) for i in range(n)]
+    train_gen = torch.Generator(args.device).manual_seed(train_seed)
+    main_gen = torch.Generator().manual_seed(main_seed)  # warm-up actions, BRP, BTT targets, distillation
     space = eval_env.action_space
     obs_dim, act_dim = eval_env.observation_space.shape[0], space.shape[0]
     episode_limit = eval_env.spec.max_episode_steps
     buffer = ReplayBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_steps), args.device)
-    # Generation 0: independent random actors and no BTT; until the first tell the center is a random actor.
-    torch.manual_seed(seeds[0])
-    center = Actor(obs_dim, act_dim, space.low, space.high, args.hidden).to(args.device)
+    # Generation 0: n independent random actors and no BTT; until the first tell the center is a random actor.
+    torch.manual_seed(init_seed)
+    center = Actor(obs_dim, act_dim, space.low, space.high, args.hidden)
+    learner = TD3(obs_dim, act_dim, space.low, space.high, args.hidden, n=n, lr=args.lr, gamma=args.gamma,
+                  tau=args.tau, batch_size=args.batch_size, device=args.device)
     # The loop's state: all that a checkpoint holds besides networks, buffer and random streams.
     loop = SimpleNamespace(env_steps=0, generation=0, updates=0, next_eval=args.eval_every, since_tell=0,
                            lengths=[], update_time=0.0, wall_time=0.0, last_eval=float("nan"),
-                           offspring=[None] * n, btt_targets=[None] * n, brp_targets=[None] * n,
-                           brp_divergences=[None] * n)
+                           btt_targets=[None] * n, brp_targets=[None] * n, brp_divergences=[None] * n)
 
     if args.resume:
         run_dir = args.resume
         ckpt, saved = load_checkpoint(run_dir, args, obs_dim, act_dim)
         vars(loop).update(saved)
         center.load_state_dict(ckpt["center"])
+        learner.load_state_dict(ckpt["learner"])
         buffer.data[:ckpt["buffer"]["size"]] = ckpt["buffer"]["data"]
         buffer.size, buffer.ptr = ckpt["buffer"]["size"], ckpt["buffer"]["ptr"]
-        main_gen.set_state(ckpt["main_gen"])
-        env_rng(eval_env).state = ckpt["eval_env_rng"]
+        for gen, state in zip([train_gen, main_gen, *noise_gens], ckpt["generators"]):
+            gen.set_state(state)
+        for env, state in zip([eval_env, *envs], ckpt["env_rngs"]):
+            env_rng(env).state = state
     else:
         run_dir = make_run_dir(args.out, args.env, algo, args.seed)
         write_config(run_dir, args, algo, eval_env, threads_used=threads)
@@ -528,18 +367,19 @@ def run(args):
                       keep=(lambda r: int(r["steps"]) <= loop.env_steps) if args.resume else None)
     pop_log = CsvLog(os.path.join(run_dir, "population.csv"), POPULATION_HEADER,
                      keep=(lambda r: int(r["generation"]) < loop.generation) if args.resume else None)
-    where = f"{n_workers} worker processes x {threads} threads" if n_workers else f"one process, {threads} threads"
     verb = f"resuming at {loop.env_steps} env steps" if args.resume else "starting"
-    print(f"{algo} on {args.env}, lambda={n}, {args.total_steps} env steps, {where}: {verb} -> {run_dir}", flush=True)
+    print(f"{algo} on {args.env}, lambda={n}, {args.total_steps} env steps, one batched learner on "
+          f"{args.device} ({threads} threads): {verb} -> {run_dir}", flush=True)
     start = time.time() - loop.wall_time
 
-    def save_checkpoint(learner_states):
+    def save_checkpoint():
         loop.wall_time = time.time() - start
-        save_atomic({"meta": {"env": args.env, "obs_dim": obs_dim, "act_dim": act_dim, "hidden": list(args.hidden),
-                              "n_offspring": n, "ensemble": args.ensemble},
-                     "loop": vars(loop), "center": center.state_dict(), "offspring_states": learner_states,
+        save_atomic({"meta": {"format": CHECKPOINT_FORMAT, "env": args.env, "obs_dim": obs_dim, "act_dim": act_dim,
+                              "hidden": list(args.hidden), "n_offspring": n, "ensemble": args.ensemble},
+                     "loop": vars(loop), "center": center.state_dict(), "learner": learner.state_dict(),
                      "buffer": {"data": buffer.data[:buffer.size].clone(), "size": buffer.size, "ptr": buffer.ptr},
-                     "main_gen": main_gen.get_state(), "eval_env_rng": env_rng(eval_env).state},
+                     "generators": [g.get_state() for g in [train_gen, main_gen, *noise_gens]],
+                     "env_rngs": [env_rng(env).state for env in [eval_env, *envs]]},
                     os.path.join(run_dir, "checkpoint.pt"))
 
     def evaluate_center():
@@ -567,13 +407,6 @@ def run(args):
         buffer.extend(transition_rows(*zip(*steps)))
         loop.lengths = loop.lengths or [len(steps)]
 
-    # The offspring live here (--workers 0) or in worker processes; either way each one runs Offspring methods.
-    pool = WorkerPool(args, n_workers, buffer, threads) if n_workers else None
-    local = None if pool else [Offspring(args, i, buffer) for i in range(n)]
-
-    def call(method, per_offspring):
-        return pool.call(method, per_offspring) if pool else [getattr(o, method)(a) for o, a in zip(local, per_offspring)]
-
     stop = []  # set by the first Ctrl-C: stop at the next safe point, after the current iteration
 
     def on_sigint(signum, frame):
@@ -582,40 +415,51 @@ def run(args):
         stop.append(True)
         print("\nCtrl-C: stopping after this iteration with a checkpoint (Ctrl-C again quits at once)", flush=True)
 
+    last_line = [time.monotonic()]
+
+    def progress(done, n_updates, iteration_start):
+        """While an iteration trains: a line at most every PROGRESS_SECONDS, ETA at this iteration's rate."""
+        now = time.monotonic()
+        if now - last_line[0] >= PROGRESS_SECONDS:
+            last_line[0] = now
+            rate = done / (now - iteration_start)  # one batched update per env step of the population
+            print(f"  gen {loop.generation}: {done}/{n_updates} updates of this iteration | steps {loop.env_steps}/"
+                  f"{args.total_steps} | {n * rate:.0f} updates/s | "
+                  f"ETA {format_time(max(args.total_steps - loop.env_steps - done, 0) / rate)}", flush=True)
+
     previous_handler = signal.signal(signal.SIGINT, on_sigint)
     try:
-        if args.resume:
-            call("load", ckpt["offspring_states"])
-        elif loop.env_steps >= loop.next_eval or loop.env_steps >= args.total_steps:
+        if not args.resume and (loop.env_steps >= loop.next_eval or loop.env_steps >= args.total_steps):
             evaluate_center()
-            save_checkpoint(call("state", [None] * n))
+            save_checkpoint()
         train_start, train_start_steps = time.time(), loop.env_steps
         while loop.env_steps < args.total_steps and not stop:
             # Train, then roll out: every learner takes one gradient step per env step of the whole
             # population (as the authors do), then runs one noisy episode whose return is its fitness.
             n_updates = round(np.mean(loop.lengths) * n)
-            center_vec = parameters_to_vector(center.parameters()).detach() if loop.generation > 0 else None
-            jobs = [{"actor": loop.offspring[i], "center": center_vec, "btt_target": loop.btt_targets[i],
-                     "n_updates": n_updates} for i in range(n)]
-            results = call("step", jobs)
-            check_finite(results, loop.generation)
-            for r in results:
-                buffer.extend(r["rows"])
-            procs = max(n_workers, 1)
-            loop.update_time += max(sum(r["stats"]["train_seconds"] for r in results[w::procs]) for w in range(procs))
-            returns, loop.lengths = [r["return"] for r in results], [r["length"] for r in results]
+            actor_loss = None
+            if loop.btt_targets[0] is not None:  # eq. 8 from the first generation with a center on
+                actor_loss = btt_loss(copy.deepcopy(center).to(args.device), loop.btt_targets, args.sigma, args.alpha)
+            t, t_mono = time.perf_counter(), time.monotonic()
+            stats = learner.train(buffer, n_updates, actor_loss, train_gen,
+                                  progress=lambda done: progress(done, n_updates, t_mono))
+            loop.update_time += time.perf_counter() - t
+            actors = [learner.get_actor(i) for i in range(n)]
+            episodes = [rollout(env, actor, args.expl_noise, gen) for env, actor, gen in zip(envs, actors, noise_gens)]
+            returns, loop.lengths = [e[0] for e in episodes], [e[1] for e in episodes]
+            check_finite(stats, actors, returns, loop.generation)
+            for _, _, rows in episodes:
+                buffer.extend(rows)
             loop.env_steps += sum(loop.lengths)
             loop.updates += n_updates
             loop.since_tell += n_updates
-            loop.offspring = [None] * n
-            actors = [vector_to_module(r["actor"], center) for r in results]
 
             if args.ensemble:
                 # TD3-Ensemble: no selection; the policy evaluated is the offspring with the best fitness.
                 center = actors[int(np.argmax(returns))]
             elif loop.since_tell >= n * episode_limit:
                 # Tell, then ask: a new generation once lambda full episodes' worth of updates is done.
-                states = buffer.sample(args.brp_states, main_gen)[0]
+                states = buffer.sample(args.brp_states, main_gen)[0].cpu()
                 with torch.no_grad():
                     trained = [divergence(a(states), center(states)).item() for a in actors]
                 for i in range(n):
@@ -625,17 +469,17 @@ def run(args):
                 if args.recombine == "linear":
                     center = recombine(actors, returns)
                 else:
-                    center = distill(center, actors, returns, buffer.sample(10_000, main_gen)[0], generator=main_gen)
+                    center = distill(center, actors, returns, buffer.sample(10_000, main_gen)[0].cpu(), generator=main_gen)
                 try:
                     children, loop.brp_targets = brp(center, states, n, args.brp_max_delta, generator=main_gen)
                 except RuntimeError as e:
                     raise RunError(f"generation {loop.generation}: {e}") from None
-                with torch.no_grad():
-                    loop.brp_divergences = [divergence(c(states), center(states)).item() for c in children]
-                loop.offspring = [parameters_to_vector(c.parameters()).detach() for c in children]
-                if not all(torch.isfinite(v).all() for v in loop.offspring):
+                if not all(torch.isfinite(p).all() for c in children for p in c.parameters()):
                     raise RunError(f"generation {loop.generation}: the new center or its BRP offspring have "
                                    "non-finite parameters; stopped, the last good checkpoint stays")
+                with torch.no_grad():
+                    loop.brp_divergences = [divergence(c(states), center(states)).item() for c in children]
+                learner.set_actors(children)
                 loop.btt_targets = stratified_targets(n, args.btt_max_delta, main_gen)
                 loop.generation += 1
                 loop.since_tell = 0
@@ -644,15 +488,14 @@ def run(args):
             if evaluated:
                 evaluate_center()
             if evaluated or stop:
-                save_checkpoint(call("state", [None] * n))
+                save_checkpoint()
             rate = (loop.env_steps - train_start_steps) / max(time.time() - train_start, 1e-9)
+            last_line[0] = time.monotonic()
             print(f"steps {loop.env_steps}/{args.total_steps} ({min(100, 100 * loop.env_steps / args.total_steps):5.1f}%) | "
                   f"gen {loop.generation} | best fitness {max(returns):.1f} | eval {loop.last_eval:.1f} | "
                   f"{rate:.1f} steps/s | ETA {format_time(max(args.total_steps - loop.env_steps, 0) / rate)}", flush=True)
     finally:
         signal.signal(signal.SIGINT, previous_handler)
-        if pool:
-            pool.close()
         eval_log.close()
         pop_log.close()
     if stop:

@@ -1,20 +1,23 @@
 """Where BEL's time goes on this machine, measured side by side.
 
-    python bench.py           the table for the README (about five minutes on 2 cores)
-    python bench.py --quick   the same table at small sizes, in about 11 seconds (for the tests)
+    python bench.py           the table for the README (about eight minutes on 2 cores)
+    python bench.py --quick   the same table at small sizes, in seconds (for the tests)
 
-1. one TD3 update, ours (td3.py) against a plain Fujimoto-style reference written below, one thread
+1. one TD3 update, ours (td3.py, one member) against a plain Fujimoto-style reference written
+   below, one thread
 2. BRP for 5 offspring: median time and the share of offspring within eps of their target
-3. training throughput of one generation (lambda = 5) in gradient updates per second, and the
-   ceiling that owning 5 offspring in 2 workers puts on --workers 2
+3. training throughput of one generation (lambda = 5, eq. 8 against a center) in learner updates
+   per second, at the paper's sizes and at 64-64: one learner on one thread, lambda separate
+   learners on all threads, and the population as one batched learner on all threads
 4. the share of a short full run's wall time spent outside gradient updates
 5. from these, the expected wall time of a 1M-step run
+With CUDA: item 3's population row and item 5 on the GPU, and the batch-1 actor forward (roll-outs)
+on the GPU against a CPU copy.
 """
 import argparse
 import contextlib
 import copy
 import csv
-import functools
 import os
 import platform
 import statistics
@@ -29,6 +32,7 @@ from torch import nn
 
 import bel
 from brp import brp, divergence
+from btt import btt_loss
 from td3 import TD3, Actor, ReplayBuffer, transition_rows
 
 OBS, ACT = 17, 6  # HalfCheetah
@@ -153,46 +157,69 @@ def bench_brp(rows, hidden, repeats, n=5, max_delta=0.1, eps=5e-3):
     return statistics.median(times), hits / total
 
 
-def bench_throughput(rows, hidden, batch, n_updates, repeats):
-    """Gradient updates per second of one generation (lambda = 5 learners, n_updates each) for
-    --workers 0 on one thread, --workers 0 on all threads and --workers 2 with bel.py's default
-    threads. The three take turns, generation by generation, so a slow spell of the machine hits
-    all three alike. Returns {config: (median rate, median ratio to one thread in the same turn)}."""
-    configs = list(dict.fromkeys([(0, 1), (0, os.cpu_count()), (2, None)]))  # one core: (0, 1) once
-    n = 5
+def bench_throughput(rows, hidden, batch, n_updates, repeats, n=5):
+    """Learner updates per second of one generation's training: n learners, n_updates each, with
+    eq. 8 against a center. Three configurations take turns, generation by generation, so a slow
+    spell of the machine hits all alike. Returns {label: (median rate, median ratio to the first
+    row in the same turn)}."""
+    cores = os.cpu_count()
     buffer = ReplayBuffer(OBS, ACT, len(rows))
     buffer.extend(rows)
-    runners, pools = {}, []
-    try:
-        for workers, threads in configs:
-            args = bel.parse_args(["--n-offspring", str(n), "--hidden", ",".join(map(str, hidden)),
-                                   "--batch-size", str(batch), "--workers", str(workers), "--max-episode-steps", "20"]
-                                  + (["--threads", str(threads)] if threads else []))
-            if workers:
-                pools.append(bel.WorkerPool(args, workers, buffer, max(1, os.cpu_count() // workers)))
-                runners[workers, threads] = (1, functools.partial(pools[-1].call, "step"))
-            else:
-                local = [bel.Offspring(args, i, buffer) for i in range(n)]
-                runners[workers, threads] = (threads, lambda jobs, local=local: [o.step(j) for o, j in zip(local, jobs)])
 
-        def generation(config, k):
-            threads, step = runners[config]
-            bel.set_threads(threads)  # the main process's; workers set their own
-            t = time.perf_counter()
-            step([{"actor": None, "center": None, "btt_target": None, "n_updates": k}] * n)
-            return n * k / (time.perf_counter() - t)
+    def learners(k, members):
+        torch.manual_seed(0)
+        return [TD3(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden, n=members, batch_size=batch) for _ in range(k)]
 
-        for config in configs:
-            generation(config, 5)  # start-up: the workers' spawn, first allocations
-        rates = {config: [] for config in configs}
-        for _ in range(repeats):
-            for config in configs:
-                rates[config].append(generation(config, n_updates))
-        base = rates[configs[0]]
-        return {c: (statistics.median(r), statistics.median(x / b for x, b in zip(r, base))) for c, r in rates.items()}
-    finally:
-        for pool in pools:
-            pool.close()
+    center = Actor(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden)
+    targets = [(i + 0.5) / n for i in range(n)]
+    configs = {"one learner, 1 thread": (1, [(learners(1, 1)[0], targets[:1])]),
+               f"{n} separate learners, {cores} threads": (cores, list(zip(learners(n, 1), [[t] for t in targets]))),
+               f"population of {n}, one batched learner, {cores} threads": (cores, [(learners(1, n)[0], targets)])}
+    gen = torch.Generator().manual_seed(0)
+
+    def generation(threads, jobs, k):
+        bel.set_threads(threads)
+        t = time.perf_counter()
+        for learner, tg in jobs:
+            learner.train(buffer, k, btt_loss(center, tg, 0.1, 1.0), gen)
+        return sum(learner.n for learner, _ in jobs) * k / (time.perf_counter() - t)
+
+    for threads, jobs in configs.values():
+        generation(threads, jobs, 5)  # first allocations
+    rates = {label: [] for label in configs}
+    for _ in range(repeats):
+        for label, (threads, jobs) in configs.items():
+            rates[label].append(generation(threads, jobs, n_updates))
+    base = next(iter(rates.values()))
+    return {c: (statistics.median(r), statistics.median(x / b for x, b in zip(r, base))) for c, r in rates.items()}
+
+
+def bench_cuda(rows, hidden, batch, n_updates, repeats, n=5):
+    """On the GPU: the population's learner updates per second (as item 3), and microseconds per
+    batch-1 actor forward (a roll-out step) on the GPU and on a CPU copy."""
+    buffer = ReplayBuffer(OBS, ACT, len(rows), "cuda")
+    buffer.extend(rows)
+    torch.manual_seed(0)
+    learner = TD3(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden, n=n, batch_size=batch, device="cuda")
+    center = Actor(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden)
+    loss = btt_loss(copy.deepcopy(center).cuda(), [(i + 0.5) / n for i in range(n)], 0.1, 1.0)
+    gen = torch.Generator("cuda").manual_seed(0)
+    learner.train(buffer, 20, loss, gen)  # train() ends by reading its losses: the GPU is done
+    rates = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        learner.train(buffer, n_updates, loss, gen)
+        rates.append(n * n_updates / (time.perf_counter() - t))
+    forward = {}
+    for device in ("cuda", "cpu"):
+        actor, obs = copy.deepcopy(center).to(device), torch.zeros(OBS)
+        with torch.no_grad():
+            for k in range(1100):
+                if k == 100:
+                    t = time.perf_counter()
+                actor(obs.to(device)).cpu()  # a roll-out needs the action on the host
+        forward[device] = (time.perf_counter() - t) / 1000 * 1e6
+    return statistics.median(rates), forward
 
 
 def bench_run(argv):
@@ -208,10 +235,11 @@ def bench_run(argv):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true", help="small sizes and few repeats, under a minute")
+    p.add_argument("--quick", action="store_true", help="small sizes and few repeats, in seconds")
     quick = p.parse_args().quick
     bel.set_threads(1)  # as bel.py does: subnormals flushed to zero before torch starts its threads
     hidden, batch = ((64, 64), 64) if quick else ((256, 256), 256)
+    sizes = [(64, 64)] if quick else [(256, 256), (64, 64)]
     run_argv = (["--hidden", "64,64", "--batch-size", "64", "--total-steps", "1500", "--warmup-steps", "1000",
                  "--max-episode-steps", "100", "--eval-every", "1000", "--eval-episodes", "2"] if quick else
                 ["--total-steps", "15000", "--warmup-steps", "10000", "--eval-every", "10000"])
@@ -221,12 +249,15 @@ def main():
     t_ours, t_ref = bench_update(rows, hidden, batch, block=10 if quick else 50, repeats=3 if quick else 10)
     t_brp, within = bench_brp(rows, (256, 256), repeats=3 if quick else 20)
     k, repeats = (20, 1) if quick else (300, 7)
-    thr = bench_throughput(rows, hidden, batch, k, repeats)
+    thr = {size: bench_throughput(rows, size, batch, k, repeats) for size in sizes}
+    cuda = bench_cuda(rows, hidden, batch, k, repeats) if torch.cuda.is_available() else None
     wall, in_updates = quiet(bench_run, run_argv) if quick else bench_run(run_argv)
     outside = 1 - in_updates / wall
-    best = max(rate for rate, _ in thr.values())
+    outside_per_step = (wall - in_updates) / int(run_argv[run_argv.index("--total-steps") + 1])
     n_updates_1m = 5 * (1_000_000 - 10_000)
-    hours = n_updates_1m / best / (1 - outside) / 3600
+
+    def hours(rate):  # the updates at this rate, plus the time outside them per env step, measured here
+        return (n_updates_1m / rate + outside_per_step * 1_000_000) / 3600
 
     size = f"{hidden[0]}-{hidden[1]}, batch {batch}"
     print(f"\nmachine: {platform.processor() or platform.machine()}, {cpu_model()}, {cores} cores, "
@@ -236,18 +267,25 @@ def main():
           f" = **{t_ours / t_ref:.2f}** | <= 0.9 |")
     print(f"| 2. BRP, 5 offspring, 256-256, 256 states: median time; within eps | {t_brp:.3f} s; "
           f"{100 * within:.0f}% | <= 0.2 s; 100% |")
-    for (w, t), (rate, ratio) in thr.items():
-        label = f"--workers {w} --threads {t}" if t else f"--workers {w} (default threads)"
-        print(f"| 3. training throughput, lambda 5, {label} | {rate:.0f} updates/s ({ratio:.2f}x) |"
-              f"{' >= 1.8x' if w == 2 else ''} |")
-    if cores == 2:  # each worker has one thread; the fifth offspring trains alone on both
-        gain = thr[(0, cores)][1]
-        print(f"| 3. ceiling of --workers 2: 5 / (2 + 1 / {gain:.2f}), the two-thread gain above | "
-              f"{5 / (2 + 1 / gain):.2f}x | |")
+    for (h1, h2), table in thr.items():
+        for label, (rate, ratio) in table.items():
+            target = ""
+            if label.startswith("population"):
+                target = ">= 3.0x" if (h1, h2) == (64, 64) else ">= 1.2x the separate row; aim 2.0x"
+            print(f"| 3. training throughput, {h1}-{h2}, {label} | {rate:.0f} updates/s ({ratio:.2f}x) | {target} |")
+    population = thr[hidden][next(label for label in thr[hidden] if label.startswith("population"))][0]
+    if cuda:
+        rate, forward = cuda
+        gpu = torch.cuda.get_device_name()
+        print(f"| 3. training throughput, {size}, population of 5 on {gpu} | {rate:.0f} updates/s | |")
+        print(f"| roll-out step: batch-1 actor forward, {gpu} / CPU copy | {forward['cuda']:.0f} us / "
+              f"{forward['cpu']:.0f} us | |")
     print(f"| 4. share of wall time outside updates, `bel.py {' '.join(run_argv)}` | {100 * outside:.1f}% "
           f"({wall:.0f} s wall) | <= 10% |")
-    print(f"| 5. expected 1M-step run at {size} ({n_updates_1m / 1e6:.2f}M updates at the best throughput) |"
-          f" {hours:.1f} h | |")
+    print(f"| 5. expected 1M-step run at {size} ({n_updates_1m / 1e6:.2f}M updates at the population row) |"
+          f" {hours(population):.1f} h | |")
+    if cuda:
+        print(f"| 5. expected 1M-step run at {size} on {torch.cuda.get_device_name()} | {60 * hours(cuda[0]):.0f} min | |")
 
 
 def quiet(fn, *a):

@@ -61,9 +61,11 @@ def sensitivity(actor: nn.Module, states: torch.Tensor) -> torch.Tensor:
 def divergence(actions_a: torch.Tensor, actions_b: torch.Tensor) -> torch.Tensor:
     """Eq. 7: the root of the mean, over states and action dimensions, of the squared difference.
 
-    Written as a norm because its gradient at zero distance is 0, where sqrt's is NaN.
+    Actions are [states, action dims], or [members, states, action dims] for one divergence per
+    member. Written as a norm because its gradient at zero distance is 0, where sqrt's is NaN.
     """
-    return torch.linalg.vector_norm(actions_a - actions_b) / math.sqrt(actions_a.numel())
+    diff = actions_a - actions_b
+    return torch.linalg.vector_norm(diff, dim=(-2, -1)) / math.sqrt(diff.shape[-2] * diff.shape[-1])
 
 
 def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.Tensor = None, *,

@@ -1,8 +1,16 @@
-"""TD3 (section 3.2; Fujimoto et al. 2018), the learner inside every BEL offspring.
+"""TD3 (section 3.2; Fujimoto et al. 2018) for a population: n learners trained as one program.
+
+Each of the n members is exactly one TD3 learner: its own actor, twin critics, target networks,
+Adam moments, minibatch and target-policy noise. The only thing to learn beyond section 3.2 is the
+member dimension: every weight is stacked as [members, fan_in, fan_out], so one batched matmul
+(`baddbmm`) per layer runs all members, one Adam steps them all, and the loss is the sum of the
+members' losses. Member i's parameters enter member i's loss alone, so each member gets exactly
+its own gradient, and Adam is elementwise: n members update as n separate learners would.
+n = 1 is plain TD3.
 
 Critic: eq. 3 with TD3's three tricks (twin critics and the smaller target Q, target networks
-updated by polyak averaging, clipped noise on the target action). Actor: eq. 4, or eq. 8 (BTT,
-section 4.3) when a center and a target divergence are given. Defaults are the authors' BEL
+updated by polyak averaging, clipped noise on the target action). Actor: eq. 4, or the per-member
+loss the caller passes (BEL passes eq. 8, `btt.btt_loss`). Defaults are the authors' BEL
 settings: lr 1e-3, the actor updated at every critic step, polyak 0.005.
 
 On the CPU, call torch.set_flush_denormal(True) before torch starts its threads, as bel.py does
@@ -15,22 +23,18 @@ import numpy as np
 import torch
 from torch import nn
 
-from btt import btt_actor_loss, divergence
-
-
-def mlp(sizes):
-    layers = []
-    for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
-        layers += [nn.Linear(fan_in, fan_out), nn.ReLU()]
-    return nn.Sequential(*layers[:-1])
-
 
 class Actor(nn.Module):
-    """Deterministic policy: a ReLU MLP, tanh output scaled to [action_low, action_high]."""
+    """One deterministic policy: a ReLU MLP of nn.Linear layers, tanh output scaled to
+    [action_low, action_high]. BRP, BTT and recombination work on these; see TD3.get_actor."""
 
     def __init__(self, obs_dim, act_dim, action_low, action_high, hidden=(256, 256)):
         super().__init__()
-        self.net = nn.Sequential(mlp([obs_dim, *hidden, act_dim]), nn.Tanh())
+        sizes = [obs_dim, *hidden, act_dim]
+        layers = []
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            layers += [nn.Linear(fan_in, fan_out), nn.ReLU()]
+        self.net = nn.Sequential(nn.Sequential(*layers[:-1]), nn.Tanh())
         low = torch.as_tensor(action_low, dtype=torch.float32)
         high = torch.as_tensor(action_high, dtype=torch.float32)
         self.register_buffer("scale", (high - low) / 2)
@@ -40,29 +44,29 @@ class Actor(nn.Module):
         return self.offset + self.scale * self.net(obs)
 
 
-class Critic(nn.Module):
-    """Twin Q-networks Q1, Q2 (ReLU MLPs on [s, a]) held as one stack of weights.
+class MLPs(nn.Module):
+    """k ReLU MLPs of one shape, as stacked weights [k, fan_in, fan_out] and biases [k, 1, fan_out].
 
-    Both heads run as one batched matmul per layer; forward returns [2, batch, 1].
-    `heads=slice(0, 1)` evaluates Q1 alone, as the actor loss needs. Initialised like nn.Linear.
+    forward(x [k, batch, fan_in]) runs all k with one batched matmul per layer; `rows` (a slice)
+    runs only those. Each copy is initialised like nn.Linear, U(+-1/sqrt(fan_in)).
     """
 
-    def __init__(self, obs_dim, act_dim, hidden=(256, 256), n_heads=2):
+    def __init__(self, k, sizes):
         super().__init__()
-        sizes = [obs_dim + act_dim, *hidden, 1]
         self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
         for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
             bound = 1 / math.sqrt(fan_in)
-            self.weights.append(nn.Parameter(torch.empty(n_heads, fan_in, fan_out).uniform_(-bound, bound)))
-            self.biases.append(nn.Parameter(torch.empty(n_heads, 1, fan_out).uniform_(-bound, bound)))
+            self.weights.append(nn.Parameter(torch.empty(k, fan_in, fan_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(k, 1, fan_out).uniform_(-bound, bound)))
 
-    def forward(self, obs, action, heads=slice(None)):
-        x = torch.cat([obs, action], -1)
-        x = x.expand(self.weights[0][heads].shape[0], *x.shape)
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            x = torch.baddbmm(b[heads], x, w[heads])
-            if i < len(self.weights) - 1:
-                x = torch.relu(x)
+    def forward(self, x, rows=None):
+        layers = list(zip(self.weights, self.biases))
+        if rows is not None:  # only then: the backward of a slice writes a full-size zero gradient
+            layers = [(w[rows], b[rows]) for w, b in layers]
+        for i, (w, b) in enumerate(layers):
+            x = torch.baddbmm(b, x, w)
+            if i < len(layers) - 1:
+                x = torch.relu_(x)  # in place: baddbmm's backward does not need its output
         return x
 
 
@@ -98,91 +102,144 @@ class ReplayBuffer:
             self.ptr = (self.ptr + len(chunk)) % self.capacity
             self.size = min(self.size + len(chunk), self.capacity)
 
-    def sample(self, batch_size, generator=None):
-        """(obs, action, reward, next_obs, terminated), uniformly with replacement."""
+    def sample(self, shape, generator=None):
+        """(obs, action, reward, next_obs, terminated), uniformly with replacement; `shape` is the
+        batch size or, for n members' minibatches, (n, batch size)."""
         device = generator.device if generator is not None else self.data.device
-        idx = torch.randint(0, self.size, (batch_size,), generator=generator, device=device).to(self.data.device)
-        return torch.split(self.data[idx], self.columns, dim=-1)
+        shape = shape if isinstance(shape, tuple) else (shape,)
+        idx = torch.randint(0, self.size, shape, generator=generator, device=device).to(self.data.device)
+        rows = self.data.index_select(0, idx.flatten()).view(*shape, -1)  # faster than data[idx]
+        return torch.split(rows, self.columns, dim=-1)
+
+
+def linears(actor):
+    return [m for m in actor.modules() if isinstance(m, nn.Linear)]
 
 
 class TD3:
-    """One learner: actor, twin critic and their targets. `train` runs n gradient steps."""
+    """n TD3 learners (members) of one shape. `train` runs n_steps gradient steps of every member.
 
-    def __init__(self, obs_dim, act_dim, action_low, action_high, hidden=(256, 256), *, lr=1e-3,
+    actor:  MLPs with n rows; row i is member i's policy.
+    critic: MLPs with 2n rows, heads first: row i is member i's Q1, row n + i its Q2.
+    """
+
+    def __init__(self, obs_dim, act_dim, action_low, action_high, hidden=(256, 256), *, n=1, lr=1e-3,
                  gamma=0.99, tau=0.005, policy_noise=0.2, noise_clip=0.5, policy_delay=1,
-                 batch_size=256, alpha=1.0, sigma=0.1, device="cpu"):
-        self.lr, self.gamma, self.tau, self.batch_size = lr, gamma, tau, batch_size
+                 batch_size=256, device="cpu"):
+        self.n, self.obs_dim, self.act_dim, self.hidden = n, obs_dim, act_dim, tuple(hidden)
+        self.lr, self.gamma, self.tau, self.batch_size, self.device = lr, gamma, tau, batch_size, device
         self.policy_noise, self.noise_clip, self.policy_delay = policy_noise, noise_clip, policy_delay
-        self.alpha, self.sigma, self.device = alpha, sigma, device
-        self.critic = Critic(obs_dim, act_dim, hidden).to(device)
+        self.action_low, self.action_high = np.asarray(action_low), np.asarray(action_high)
+        self.low = torch.as_tensor(action_low, dtype=torch.float32, device=device)
+        self.high = torch.as_tensor(action_high, dtype=torch.float32, device=device)
+        self.scale, self.offset = (self.high - self.low) / 2, (self.high + self.low) / 2
+        self.actor = MLPs(n, [obs_dim, *hidden, act_dim]).to(device)
+        self.critic = MLPs(2 * n, [obs_dim + act_dim, *hidden, 1]).to(device)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=lr, fused=True)
-        self.set_actor(Actor(obs_dim, act_dim, action_low, action_high, hidden))
+        self.online = list(self.actor.parameters()) + list(self.critic.parameters())
+        self.targets = list(self.actor_target.parameters()) + list(self.critic_target.parameters())
         self.n_updates = 0
 
-    def set_actor(self, actor):
-        """A new actor (a BRP offspring): its own fresh Adam, and its target reset to a copy of it."""
-        self.actor = actor.to(self.device)
-        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+    def pi(self, actor, obs):
+        """The members' actions [n, batch, act_dim] on their states obs [n, batch, obs_dim]."""
+        return self.offset + self.scale * torch.tanh(actor(obs))
+
+    def q(self, critic, obs, action):
+        """Both heads of every member's twin critic: [2, n, batch, 1]."""
+        x = torch.cat([obs, action], -1)
+        return critic(x.repeat(2, 1, 1)).unflatten(0, (2, self.n))
+
+    def act(self, obs):
+        """Every member's action for one observation, without noise: [n, act_dim]."""
+        with torch.no_grad():
+            obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+            return self.pi(self.actor, obs.expand(self.n, 1, -1))[:, 0]
+
+    def get_actor(self, i):
+        """Member i's policy as a plain Actor on the CPU, an exact copy of its weights."""
+        actor = Actor(self.obs_dim, self.act_dim, self.action_low, self.action_high, self.hidden)
+        with torch.no_grad():
+            for linear, w, b in zip(linears(actor), self.actor.weights, self.actor.biases):
+                linear.weight.copy_(w[i].T)
+                linear.bias.copy_(b[i, 0])
+        return actor
+
+    def set_actors(self, actors):
+        """New policies for all n members (BRP offspring), copied exactly. As in the authors' code,
+        each gets a fresh Adam and its target actor is reset to a copy of it; critics stay."""
+        with torch.no_grad():
+            for i, actor in enumerate(actors):
+                for linear, w, b in zip(linears(actor), self.actor.weights, self.actor.biases):
+                    w[i].copy_(linear.weight.T)
+                    b[i, 0].copy_(linear.bias)
+        self.actor_target.load_state_dict(self.actor.state_dict())
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=self.lr, fused=True)
 
-    def train(self, buffer, n_steps, center=None, btt_target=None, generator=None):
-        """n_steps TD3 updates on minibatches from `buffer`; the actor loss is eq. 8 given a center.
+    def update(self, batch, noise, actor_loss=None):
+        """One TD3 step of every member: batch = (s, a, r, s', terminated), each [n, batch, ...],
+        noise ~ N(0, 1) [n, batch, act_dim] for the target action. Returns the members' critic and
+        actor losses, [n] each (the actor's None on a delayed step)."""
+        obs, action, reward, next_obs, terminated = batch
+        # Critic, eq. 3: y = r + gamma (1 - terminated) min_j Q'_j(s', clip(pi'(s') + noise)).
+        with torch.no_grad():
+            noise = (noise * self.policy_noise).clamp(-self.noise_clip, self.noise_clip) * self.scale
+            next_action = torch.clamp(self.pi(self.actor_target, next_obs) + noise, self.low, self.high)
+            y = reward + self.gamma * (1 - terminated) * self.q(self.critic_target, next_obs, next_action).amin(0)
+        critic_loss = (self.q(self.critic, obs, action) - y).pow(2).mean((2, 3)).sum(0)  # MSE of Q1 + Q2
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.sum().backward()
+        self.critic_opt.step()
+        self.n_updates += 1
+        if self.n_updates % self.policy_delay:
+            return critic_loss.detach(), None
 
-        Returns the mean critic and actor losses, and with a center the mean divergence to it.
+        # Actor, eq. 4 (or the caller's): Q1 of each member's own critic. Only the action needs a gradient.
+        self.critic.requires_grad_(False)
+        pi = self.pi(self.actor, obs)
+        q1 = self.critic(torch.cat([obs, pi], -1), rows=slice(0, self.n))
+        loss = -q1.mean((1, 2)) if actor_loss is None else actor_loss(q1, pi, obs)
+        self.actor_opt.zero_grad(set_to_none=True)
+        loss.sum().backward()
+        self.actor_opt.step()
+        self.critic.requires_grad_(True)
+        torch._foreach_lerp_(self.targets, self.online, self.tau)  # polyak: p' += tau (p - p')
+        return critic_loss.detach(), loss.detach()
+
+    def train(self, buffer, n_steps, actor_loss=None, generator=None, progress=None):
+        """n_steps TD3 steps of every member, each on its own minibatch from `buffer`.
+
+        actor_loss(q1, pi, obs) -> [n], the members' actor losses (default eq. 4: -mean Q1), on
+        q1 [n, batch, 1], pi and obs [n, batch, ...]. progress(k), if given, is called after step
+        k. Nothing here waits for the device. Returns each member's mean losses, lists of n floats.
         """
-        btt = center is not None and btt_target is not None
-        scale, low, high = self.actor.scale, self.actor.offset - self.actor.scale, self.actor.offset + self.actor.scale
-        critic_params = list(self.critic.parameters())
-        target_params = list(self.actor_target.parameters()) + list(self.critic_target.parameters())
-        online_params = list(self.actor.parameters()) + critic_params
-        sums = torch.zeros(3, device=self.device)
+        sums = torch.zeros(2, self.n, device=self.device)
         n_actor = 0
-        for _ in range(n_steps):
-            obs, action, reward, next_obs, terminated = buffer.sample(self.batch_size, generator)
+        for step in range(1, n_steps + 1):
+            batch = buffer.sample((self.n, self.batch_size), generator)
+            noise = torch.randn(batch[1].shape, generator=generator, device=self.device)
+            critic_loss, loss = self.update(batch, noise, actor_loss)
+            sums[0] += critic_loss
+            if loss is not None:
+                sums[1] += loss
+                n_actor += 1
+            if progress is not None:
+                progress(step)
+        means = (sums / torch.tensor([[max(n_steps, 1)], [max(n_actor, 1)]], device=self.device)).tolist()
+        return {"critic_loss": means[0], "actor_loss": means[1]}
 
-            # Critic, eq. 3: y = r + gamma (1 - terminated) min_j Q'_j(s', clip(pi'(s') + noise)).
-            with torch.no_grad():
-                noise = torch.randn(action.shape, generator=generator, device=self.device)
-                noise = (noise * self.policy_noise).clamp(-self.noise_clip, self.noise_clip) * scale
-                next_action = torch.clamp(self.actor_target(next_obs) + noise, low, high)
-                target_q = self.critic_target(next_obs, next_action).amin(0)
-                y = reward + self.gamma * (1 - terminated) * target_q
-            critic_loss = (self.critic(obs, action) - y).pow(2).mean((1, 2)).sum()
-            self.critic_opt.zero_grad(set_to_none=True)
-            critic_loss.backward()
-            self.critic_opt.step()
-            sums[0] += critic_loss.detach()
-            self.n_updates += 1
-            if self.n_updates % self.policy_delay:
-                continue
+    def state_dict(self):
+        """Everything needed to continue exactly (the caller keeps its random generator)."""
+        return {**{k: copy.deepcopy(getattr(self, k).state_dict()) for k in self.NETS}, "n_updates": self.n_updates}
 
-            # Actor, eq. 4 or eq. 8. Critic weights need no gradient here, only the action does.
-            for p in critic_params:
-                p.requires_grad_(False)
-            pi = self.actor(obs)
-            q1 = self.critic(obs, pi, heads=slice(0, 1))
-            if btt:
-                with torch.no_grad():
-                    center_actions = center(obs)
-                actor_loss = btt_actor_loss(q1, pi, center_actions, btt_target, self.sigma, self.alpha)
-                sums[2] += divergence(pi.detach(), center_actions)
-            else:
-                actor_loss = -q1.mean()
-            self.actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            self.actor_opt.step()
-            for p in critic_params:
-                p.requires_grad_(True)
-            sums[1] += actor_loss.detach()
-            n_actor += 1
+    def load_state_dict(self, state):
+        for k in self.NETS:
+            getattr(self, k).load_state_dict(state[k])
+        self.n_updates = state["n_updates"]
 
-            torch._foreach_lerp_(target_params, online_params, self.tau)  # polyak: p' += tau (p - p')
-        means = (sums / torch.tensor([max(n_steps, 1), max(n_actor, 1), max(n_actor, 1)], device=self.device)).tolist()
-        stats = {"critic_loss": means[0], "actor_loss": means[1]}
-        if btt:
-            stats["divergence"] = means[2]
-        return stats
+    NETS = ("actor", "actor_target", "critic", "critic_target", "actor_opt", "critic_opt")
 
 
 def main(argv=None):
@@ -230,7 +287,7 @@ def main(argv=None):
         print(f"td3.py: error: {e}", file=sys.stderr)
         sys.exit(2)
     bel.set_threads(args.threads or torch.get_num_threads())
-    env_seed, eval_seed, init_seed, train_seed = bel.stream_seeds(args.seed, 0)
+    init_seed, train_seed, env_seed, eval_seed, _ = bel.stream_seeds(args.seed, 0)
     torch.manual_seed(init_seed)
     gen = torch.Generator().manual_seed(train_seed)  # random start actions, exploration, minibatches
     space = env.action_space
@@ -251,10 +308,8 @@ def main(argv=None):
         if t < args.start_steps:
             action = low + (high - low) * torch.rand(act_dim, generator=gen)
         else:
-            with torch.no_grad():
-                action = agent.actor(torch.as_tensor(obs, dtype=torch.float32))
-            noise = torch.randn(act_dim, generator=gen) * args.expl_noise * agent.actor.scale
-            action = torch.clamp(action + noise, low, high)
+            noise = torch.randn(act_dim, generator=gen) * args.expl_noise * agent.scale
+            action = torch.clamp(agent.act(obs)[0] + noise, low, high)
         next_obs, reward, terminated, truncated, _ = env.step(action.numpy())
         buffer.add(obs, action, reward, next_obs, terminated)
         obs = env.reset()[0] if terminated or truncated else next_obs
@@ -263,10 +318,11 @@ def main(argv=None):
             agent.train(buffer, 1, generator=gen)
             train_seconds += time.perf_counter() - t0
         if (t + 1) % args.eval_every == 0 or t + 1 == args.total_steps:
-            mean, std = bel.evaluate(eval_env, agent.actor, args.eval_episodes)
+            actor = agent.get_actor(0)
+            mean, std = bel.evaluate(eval_env, actor, args.eval_episodes)
             log.write(steps=t + 1, generation=0, updates=agent.n_updates, wall_time=f"{time.time() - start:.2f}",
                       update_time=f"{train_seconds:.2f}", return_mean=f"{mean:.6f}", return_std=f"{std:.6f}")
-            bel.save_atomic(agent.actor.state_dict(), os.path.join(run_dir, "center.pt"))
+            bel.save_atomic(actor.state_dict(), os.path.join(run_dir, "center.pt"))
             rate = (t + 1) / (time.time() - start)
             print(f"steps {t + 1}/{args.total_steps} ({100 * (t + 1) / args.total_steps:5.1f}%) | eval {mean:.1f} | "
                   f"{rate:.1f} steps/s | ETA {bel.format_time((args.total_steps - t - 1) / rate)}", flush=True)

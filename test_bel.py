@@ -4,17 +4,16 @@ Components (brute force, hand formulas, closed forms):
 brp.py        eq. 5 (sensitivity), eq. 6/7 and Algorithm 1 (perturb, brp)      section 4.2
 btt.py        eq. 8 (behaviour potential well)                                 section 4.3
 recombine.py  rank weights, linear recombination, eq. 9 distillation           sections 4.1, 5.2
-td3.py        TD3 critic target, replay buffer, twin critic                    section 3.2
+td3.py        TD3 critic target, the population = n plain learners, replay buffer  section 3.2
 delayed_env   DelayedHalfCheetah: reward released every 20 steps               section 5.2
 
-End to end (bel.py, td3.py, plot.py, bench.py): run files, reproducibility, workers equal to the
-sequential loop, dying workers, checkpoints and exact resume, bad input.
+End to end (bel.py, td3.py, plot.py, bench.py): run files, reproducibility, progress, Ctrl-C,
+checkpoints and exact resume, bad input.
 """
 import copy
 import csv
 import json
 import math
-import multiprocessing
 import os
 import re
 import signal
@@ -480,15 +479,24 @@ OBS, ACT = 3, 2
 LOW, HIGH = np.array([-1.0, 0.0]), np.array([1.0, 3.0])
 
 
-def q_head(critic, h, obs, action):
-    """Q-network head h evaluated layer by layer with F.linear, independent of the batched forward."""
-    x = torch.cat([obs, action], -1)
-    n = len(critic.weights)
-    for j, (w, b) in enumerate(zip(critic.weights, critic.biases)):
-        x = nn.functional.linear(x, w[h].T, b[h, 0])
+def row_mlp(mlps, row, x):
+    """Row `row` of a td3.MLPs evaluated layer by layer with F.linear, independent of the batched forward."""
+    n = len(mlps.weights)
+    for j, (w, b) in enumerate(zip(mlps.weights, mlps.biases)):
+        x = nn.functional.linear(x, w[row].T, b[row, 0])
         if j < n - 1:
             x = torch.relu(x)
     return x
+
+
+def q_head(agent, critic, h, obs, action, member=0):
+    """Head h (0: Q1, 1: Q2) of a member's twin critic: row h * n + member."""
+    return row_mlp(critic, h * agent.n + member, torch.cat([obs, action], -1))
+
+
+def policy(agent, actor, obs, member=0):
+    low, high = torch.as_tensor(agent.action_low).float(), torch.as_tensor(agent.action_high).float()
+    return (high + low) / 2 + (high - low) / 2 * torch.tanh(row_mlp(actor, member, obs))
 
 
 def fill_buffer(transitions, capacity=16):
@@ -509,8 +517,8 @@ def hand_critic_loss(agent, transitions, gen, *, variant=None, clip_noise=True, 
     """Critic loss of eq. 3 with TD3's tricks, by hand, reproducing the draws of one train step."""
     g = torch.Generator().set_state(gen.get_state())
     B = agent.batch_size
-    idx = torch.randint(0, len(transitions), (B,), generator=g)
-    noise = torch.randn((B, ACT), generator=g)
+    idx = torch.randint(0, len(transitions), (1, B), generator=g)[0]
+    noise = torch.randn((1, B, ACT), generator=g)[0]
     rows = [transitions[i] for i in idx.tolist()]
     s = torch.tensor(np.array([r[0] for r in rows]), dtype=torch.float32)
     a = torch.tensor(np.array([r[1] for r in rows]), dtype=torch.float32)
@@ -523,14 +531,14 @@ def hand_critic_loss(agent, transitions, gen, *, variant=None, clip_noise=True, 
         eps = noise * agent.policy_noise
         if clip_noise:
             eps = eps.clamp(-agent.noise_clip, agent.noise_clip)
-        a2 = agent.actor_target(s2) + eps * scale
+        a2 = policy(agent, agent.actor_target, s2) + eps * scale
         if clip_action:
             a2 = torch.max(torch.min(a2, high), low)
-        q1 = q_head(agent.critic_target, 0, s2, a2)
-        q2 = q_head(agent.critic_target, 1, s2, a2)
+        q1 = q_head(agent, agent.critic_target, 0, s2, a2)
+        q2 = q_head(agent, agent.critic_target, 1, s2, a2)
         q_next = {None: torch.min(q1, q2), "q1": q1, "q2": q2, "max": torch.max(q1, q2)}[variant]
         y = rew + agent.gamma * ((1 - done) if mask_terminal else 1.0) * q_next
-        return float(sum(((q_head(agent.critic, h, s, a) - y) ** 2).mean() for h in range(2)))
+        return float(sum(((q_head(agent, agent.critic, h, s, a) - y) ** 2).mean() for h in range(2)))
 
 
 def make_agent(seed, policy_noise, batch_size=12):
@@ -538,7 +546,7 @@ def make_agent(seed, policy_noise, batch_size=12):
     agent = td3.TD3(OBS, ACT, LOW, HIGH, hidden=(8, 8), lr=1e-3, gamma=0.9, tau=0.1,
                     policy_noise=policy_noise, noise_clip=0.5, batch_size=batch_size)
     with torch.no_grad():  # push the target policy near its bounds so that a' must be clipped
-        agent.actor_target.net[0][-1].bias.copy_(torch.tensor([2.0, -2.0]))
+        agent.actor_target.biases[-1][0, 0].copy_(torch.tensor([2.0, -2.0]))
     return agent
 
 
@@ -552,7 +560,7 @@ def test_td3_critic_target(terminated, policy_noise):
     buf = fill_buffer(transitions)
     gen = torch.Generator().manual_seed(2)
     expected = hand_critic_loss(agent, transitions, gen)
-    got = agent.train(buf, 1, generator=gen)["critic_loss"]
+    got = agent.train(buf, 1, generator=gen)["critic_loss"][0]
     assert got == pytest.approx(expected, rel=1e-5)
 
 
@@ -562,8 +570,8 @@ def test_td3_critic_target_is_sensitive_to_each_trick():
     transitions = make_transitions([0, 1, 0, 1, 0, 0, 0, 0], 3)
     with torch.no_grad():  # shift Q2' so that it is the smaller head on some next states, not all
         s2 = torch.tensor(np.array([t[3] for t in transitions]), dtype=torch.float32)
-        a2 = agent.actor_target(s2)
-        gap = q_head(agent.critic_target, 0, s2, a2) - q_head(agent.critic_target, 1, s2, a2)
+        a2 = policy(agent, agent.actor_target, s2)
+        gap = q_head(agent, agent.critic_target, 0, s2, a2) - q_head(agent, agent.critic_target, 1, s2, a2)
         agent.critic_target.biases[-1][1] += gap.median()
     buf = fill_buffer(transitions)
     gen = torch.Generator().manual_seed(4)
@@ -576,7 +584,7 @@ def test_td3_critic_target_is_sensitive_to_each_trick():
         "no_action_clip": hand_critic_loss(agent, transitions, gen, clip_action=False),
         "no_terminal_mask": hand_critic_loss(agent, transitions, gen, mask_terminal=False),
     }
-    got = agent.train(buf, 1, generator=gen)["critic_loss"]
+    got = agent.train(buf, 1, generator=gen)["critic_loss"][0]
     assert got == pytest.approx(expected, rel=1e-5)
     for name, value in variants.items():
         assert abs(value - expected) > 1e-3 * abs(expected), f"setup does not exercise {name}"
@@ -596,20 +604,176 @@ def test_td3_target_networks_polyak():
                                (1 - tau) * old_actor_t + tau * flat(agent.actor), rtol=1e-6, atol=1e-7)
 
 
-def test_critic_first_head_slice():
-    """Twin critics: heads=slice(0, 1) gives Q1 alone, equal to head 0 of the full forward and to Q1 by hand."""
+def sequential_from_row(mlps, row):
+    """Row `row` of a td3.MLPs as a plain nn.Sequential of nn.Linear layers (its own copy)."""
+    layers = []
+    for j, (w, b) in enumerate(zip(mlps.weights, mlps.biases)):
+        linear = nn.Linear(w.shape[1], w.shape[2])
+        with torch.no_grad():
+            linear.weight.copy_(w[row].T)
+            linear.bias.copy_(b[row, 0])
+        layers += [linear, nn.ReLU()]
+    return nn.Sequential(*layers[:-1])
+
+
+class PlainTD3:
+    """One TD3 learner of section 3.2 written plainly, for the population tests: nn.Linear layers,
+    two separate critics, torch's default (not fused) Adam, polyak and eq. 8 by hand. It starts
+    from the weights of member i of a td3.TD3 population."""
+
+    def __init__(self, agent, i):
+        n = agent.n
+        self.agent = agent
+        self.actor, self.actor_t = (sequential_from_row(m, i) for m in (agent.actor, agent.actor_target))
+        self.q = [sequential_from_row(agent.critic, h * n + i) for h in range(2)]
+        self.q_t = [sequential_from_row(agent.critic_target, h * n + i) for h in range(2)]
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=agent.lr)
+        self.critic_opt = torch.optim.Adam([p for q in self.q for p in q.parameters()], lr=agent.lr)
+        self.low = torch.as_tensor(agent.action_low).float()
+        self.high = torch.as_tensor(agent.action_high).float()
+        self.steps = 0
+
+    def pi(self, actor, s):
+        return (self.high + self.low) / 2 + (self.high - self.low) / 2 * torch.tanh(actor(s))
+
+    def step(self, batch, noise, center=None, target=None, sigma=0.1, alpha=1.0):
+        A = self.agent
+        s, a, r, s2, done = batch
+        with torch.no_grad():
+            eps = (noise * A.policy_noise).clamp(-A.noise_clip, A.noise_clip) * (self.high - self.low) / 2
+            a2 = torch.max(torch.min(self.pi(self.actor_t, s2) + eps, self.high), self.low)
+            sa2 = torch.cat([s2, a2], -1)
+            y = r + A.gamma * (1 - done) * torch.min(self.q_t[0](sa2), self.q_t[1](sa2))
+        sa = torch.cat([s, a], -1)
+        critic_loss = ((self.q[0](sa) - y) ** 2).mean() + ((self.q[1](sa) - y) ** 2).mean()
+        self.critic_opt.zero_grad()
+        critic_loss.backward()
+        self.critic_opt.step()
+        self.steps += 1
+        if self.steps % A.policy_delay:
+            return
+        pi = self.pi(self.actor, s)
+        loss = -self.q[0](torch.cat([s, pi], -1)).mean()
+        if center is not None:
+            with torch.no_grad():
+                c = center(s)
+            d = torch.sqrt(((pi - c) ** 2).mean())
+            loss = loss + alpha * (0.5 * ((d - target) / sigma) ** 2 + math.log(sigma * math.sqrt(2 * math.pi)))
+        self.actor_opt.zero_grad()
+        loss.backward()
+        self.actor_opt.step()
+        with torch.no_grad():
+            for net, net_t in [(self.actor, self.actor_t), *zip(self.q, self.q_t)]:
+                for p, p_t in zip(net.parameters(), net_t.parameters()):
+                    p_t.copy_((1 - A.tau) * p_t + A.tau * p)
+
+
+def member_batch(n, batch, seed):
+    """n minibatches of made-up transitions [n, batch, ...] and target noise, actions within bounds."""
+    g = torch.Generator().manual_seed(seed)
+    low, high = torch.tensor(LOW).float(), torch.tensor(HIGH).float()
+    obs, next_obs = torch.randn(n, batch, OBS, generator=g), torch.randn(n, batch, OBS, generator=g)
+    action = low + (high - low) * torch.rand(n, batch, ACT, generator=g)
+    reward = torch.randn(n, batch, 1, generator=g)
+    terminated = (torch.rand(n, batch, 1, generator=g) < 0.3).float()
+    return (obs, action, reward, next_obs, terminated), torch.randn(n, batch, ACT, generator=g)
+
+
+def assert_member_equals_plain(agent, i, plain, rtol, atol):
+    n = agent.n
+    pairs = [(agent.actor, i, plain.actor), (agent.actor_target, i, plain.actor_t)]
+    pairs += [(agent.critic, h * n + i, plain.q[h]) for h in range(2)]
+    pairs += [(agent.critic_target, h * n + i, plain.q_t[h]) for h in range(2)]
+    for mlps, row, seq in pairs:
+        linears = [m for m in seq if isinstance(m, nn.Linear)]
+        for w, b, linear in zip(mlps.weights, mlps.biases, linears):
+            torch.testing.assert_close(w[row].T, linear.weight, rtol=rtol, atol=atol)
+            torch.testing.assert_close(b[row, 0], linear.bias, rtol=rtol, atol=atol)
+
+
+@pytest.mark.parametrize("with_btt", [False, True], ids=["eq4", "eq8"])
+@pytest.mark.parametrize("policy_delay", [1, 2])
+def test_population_update_equals_separate_learners(with_btt, policy_delay):
+    """n members updated as one equal n plain TD3 learners given the same minibatches and noise,
+    after several steps, with eq. 4 or with each member's own eq. 8 target against one center."""
+    n, steps = 3, 6
     torch.manual_seed(0)
-    critic = td3.Critic(OBS, ACT, (8, 8))
+    agent = td3.TD3(OBS, ACT, LOW, HIGH, (8, 8), n=n, lr=1e-2, gamma=0.9, tau=0.1, policy_delay=policy_delay)
+    plain = [PlainTD3(agent, i) for i in range(n)]
+    center = td3_actor(7, OBS, ACT, (8, 8), low=LOW, high=HIGH)
+    targets = [0.05, 0.3, 0.8]
+    loss = btt.btt_loss(center, targets, 0.1, 1.0) if with_btt else None
+    start = [p.clone() for p in agent.actor.parameters()]
+    for k in range(steps):
+        batch, noise = member_batch(n, 16, seed=k)
+        agent.update(batch, noise, loss)
+        for i, p in enumerate(plain):
+            p.step([x[i] for x in batch], noise[i], *((center, targets[i]) if with_btt else ()))
+    for i, p in enumerate(plain):
+        assert_member_equals_plain(agent, i, p, rtol=1e-4, atol=1e-5)
+        assert not torch.allclose(agent.actor.weights[0][i], start[0][i], rtol=0, atol=1e-3)  # it learned
+
+
+def test_member_gradients_do_not_mix():
+    """Changing member j's loss leaves every other member's update bit for bit as it was."""
+    n, j = 3, 1
+    agents = []
+    for _ in range(2):
+        torch.manual_seed(3)
+        agents.append(td3.TD3(OBS, ACT, LOW, HIGH, (8, 8), n=n))
+    batch, noise = member_batch(n, 16, seed=5)
+
+    def changed(q1, pi, obs):  # member j alone gets an extra term
+        return -q1.mean((1, 2)) + (torch.arange(n) == j) * 5 * pi.pow(2).mean((1, 2))
+
+    agents[0].update(batch, noise)
+    agents[1].update(batch, noise, changed)
+    a, b = agents
+    for i in range(n):
+        same = all(torch.equal(w[i], v[i]) for w, v in zip(a.actor.parameters(), b.actor.parameters()))
+        assert same == (i != j), i
+    assert all(torch.equal(w, v) for w, v in zip(a.critic.parameters(), b.critic.parameters()))
+
+
+def test_member_actor_round_trip_is_exact():
+    """Member i out as a plain Actor and an Actor in as member i are bit-exact; putting actors in
+    gives them a fresh Adam and resets their targets to copies (the authors' new offspring)."""
+    torch.manual_seed(0)
+    agent = td3.TD3(OBS, ACT, LOW, HIGH, (8, 8), n=3)
+    batch, noise = member_batch(3, 16, seed=1)
+    agent.update(batch, noise)
+    assert agent.actor_opt.state
+    actors = [td3_actor(10 + i, OBS, ACT, (8, 8), low=LOW, high=HIGH) for i in range(3)]
+    agent.set_actors(actors)
+    assert not agent.actor_opt.state
+    for i, actor in enumerate(actors):
+        out = agent.get_actor(i)
+        assert all(torch.equal(p, q) for p, q in zip(out.parameters(), actor.parameters()))
+        s = torch.randn(5, OBS)
+        torch.testing.assert_close(agent.pi(agent.actor, s.expand(3, 5, OBS))[i], actor(s), rtol=1e-5, atol=1e-6)
+    assert all(torch.equal(p, q) for p, q in zip(agent.actor_target.parameters(), agent.actor.parameters()))
+    stacked = [p.clone() for p in agent.actor.parameters()]
+    agent.set_actors([agent.get_actor(i) for i in range(3)])
+    assert all(torch.equal(p, q) for p, q in zip(agent.actor.parameters(), stacked))
+
+
+def test_twin_critics_and_actors_of_every_member_by_hand():
+    """The stacked layout: member i's Q1 is critic row i, its Q2 row n + i, its policy actor row i,
+    each equal to the same network computed by hand; the Q1-only forward equals head 0."""
+    torch.manual_seed(0)
+    agent = td3.TD3(OBS, ACT, LOW, HIGH, (8, 8), n=3)
     g = torch.Generator().manual_seed(1)
-    s, a = torch.randn(9, OBS, generator=g), torch.randn(9, ACT, generator=g)
-    full = critic(s, a)
-    assert full.shape == (2, 9, 1)
-    q1 = critic(s, a, heads=slice(0, 1))
-    assert q1.shape == (1, 9, 1)
-    torch.testing.assert_close(q1[0], full[0], rtol=1e-6, atol=1e-6)
-    for h in range(2):
-        torch.testing.assert_close(full[h], q_head(critic, h, s, a), rtol=1e-5, atol=1e-6)
-    assert not torch.allclose(full[0], full[1])
+    s, a = torch.randn(3, 9, OBS, generator=g), torch.randn(3, 9, ACT, generator=g)
+    full = agent.q(agent.critic, s, a)
+    assert full.shape == (2, 3, 9, 1)
+    q1 = agent.critic(torch.cat([s, a], -1), rows=slice(0, 3))
+    torch.testing.assert_close(q1, full[0], rtol=1e-6, atol=1e-6)
+    pi = agent.pi(agent.actor, s)
+    for i in range(3):
+        torch.testing.assert_close(pi[i], policy(agent, agent.actor, s[i], i), rtol=1e-5, atol=1e-6)
+        for h in range(2):
+            torch.testing.assert_close(full[h, i], q_head(agent, agent.critic, h, s[i], a[i], i), rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(full[0], full[1]) and not torch.allclose(pi[0], pi[1])
 
 
 def test_replay_buffer_round_trip():
@@ -818,19 +982,6 @@ TINY = ["--env", "HalfCheetah-v4", "--n-offspring", "2", "--hidden", "16,16", "-
         "--warmup-steps", "400", "--total-steps", "1400", "--eval-every", "400", "--eval-episodes", "2",
         "--max-episode-steps", "200", "--brp-states", "64", "--threads", "1"]
 
-class CrashInWorker(gym.Wrapper):
-    """HalfCheetah whose simulator raises, but only inside a worker process."""
-
-    def step(self, action):
-        if multiprocessing.parent_process() is not None:
-            raise RuntimeError("simulated simulator crash")
-        return self.env.step(action)
-
-
-gym.register("CrashInWorker-v0", entry_point=lambda **kw: CrashInWorker(gym.make("HalfCheetah-v4", **kw)),
-             max_episode_steps=200)
-
-
 def tiny_run(tmp_path, *extra):
     return bel.run(bel.parse_args(TINY + ["--out", str(tmp_path), *extra]))
 
@@ -900,18 +1051,6 @@ def test_set_threads_flushes_subnormals_on_every_thread(setup, flushed):
     assert (nonzero == 0) if flushed else (nonzero > 0), proc.stderr[-2000:]
 
 
-def test_workers_give_the_sequential_run(tmp_path):
-    """--workers 2 gives the --workers 0 run: same returns, same center (to 1e-6). lambda = 3, so one
-    worker holds two offspring and runs its surplus one on both threads."""
-    sequential = tiny_run(tmp_path, "--n-offspring", "3")
-    parallel = tiny_run(tmp_path, "--n-offspring", "3", "--workers", "2")
-    assert [r["return_mean"] for r in read_eval(parallel)] == [r["return_mean"] for r in read_eval(sequential)]
-    a, _ = load_center(sequential)
-    b, _ = load_center(parallel)
-    for p, q in zip(a.parameters(), b.parameters()):
-        assert torch.allclose(p, q, atol=1e-6, rtol=0)
-
-
 @pytest.mark.parametrize("argv, message", [
     (["--env", "NoSuchEnv-v0"], "cannot make env"),
     (["--env", "CartPole-v1"], "Discrete action space"),
@@ -920,7 +1059,7 @@ def test_workers_give_the_sequential_run(tmp_path):
     (["--btt-max-delta", "-1"], "--btt-max-delta"),
     (["--sigma", "-0.1"], "--sigma"),
     (["--hidden", "256,abc"], "--hidden"),
-    (["--workers", "-1"], "--workers"),
+    (["--threads", "0"], "--threads"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     """Bad input: one line on stderr that names the problem, exit code 2, no run folder."""
@@ -939,79 +1078,22 @@ def test_bad_input_from_the_shell_has_no_traceback(tmp_path):
     assert "Traceback" not in proc.stderr and "BEL needs a bounded Box" in proc.stderr
 
 
-def children(pid):
-    """Worker processes of `pid` (multiprocessing's spawned children, not its resource tracker)."""
-    found = []
-    for entry in os.listdir("/proc"):
-        try:
-            with open(f"/proc/{entry}/stat") as f:
-                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
-            with open(f"/proc/{entry}/cmdline") as f:
-                cmd = f.read()
-        except (OSError, ValueError, IndexError):
-            continue
-        if ppid == pid and "spawn_main" in cmd:
-            found.append(int(entry))
-    return found
-
-
-def start_parallel_run(tmp_path, env="HalfCheetah-v4"):
-    argv = [a if a != "HalfCheetah-v4" else env for a in TINY]
-    argv += ["--total-steps", "1000000", "--workers", "2", "--out", str(tmp_path)]
+def test_ctrl_c_stops_at_the_next_iteration_with_a_checkpoint(tmp_path):
+    """Ctrl-C stops the run after the current iteration, with a checkpoint and the command that
+    resumes, exit code 0."""
+    argv = TINY + ["--total-steps", "1000000", "--out", str(tmp_path)]
     proc = subprocess.Popen([sys.executable, "bel.py", *argv], cwd=HERE, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    return proc
-
-
-def wait_for_workers(proc, n=2, timeout=60):
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        kids = children(proc.pid)
-        if len(kids) == n:
-            return kids
-        assert proc.poll() is None, proc.communicate()
-        time.sleep(0.2)
-    raise AssertionError("workers did not start")
-
-
-def test_killed_worker_ends_the_run(tmp_path):
-    """A worker killed by a signal ends the run within seconds, naming its offspring; no orphans."""
-    proc = start_parallel_run(tmp_path)
-    kids = wait_for_workers(proc)
-    time.sleep(2)
-    victim = sorted(kids)[1]  # spawned second: the worker of offspring 1
-    os.kill(victim, signal.SIGKILL)
-    t = time.time()
-    _, err = proc.communicate(timeout=30)
-    assert time.time() - t < 15
-    assert proc.returncode == 1 and "Traceback" not in err
-    assert "offspring 1" in err and "SIGKILL" in err
-    time.sleep(0.5)
-    assert all(not os.path.exists(f"/proc/{k}") or open(f"/proc/{k}/stat").read().split()[2] == "Z" for k in kids)
-
-
-def test_failing_worker_ends_the_run(tmp_path):
-    """An exception inside a worker ends the run with its offspring and cause, exit code 1."""
-    proc = start_parallel_run(tmp_path, env="test_bel:CrashInWorker-v0")
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 1 and "Traceback" not in err
-    assert re.search(r"offspring [01] failed", err) and "simulated simulator crash" in err
-
-
-def test_ctrl_c_stops_every_process(tmp_path):
-    """Ctrl-C stops the main process and its workers at the next safe point, with a checkpoint and
-    the command that resumes, exit code 0."""
-    proc = start_parallel_run(tmp_path)
-    kids = wait_for_workers(proc)
-    time.sleep(1)
+    for line in proc.stdout:
+        if line.startswith("steps "):  # training has begun
+            break
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0 and "Traceback" not in err
     run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
     assert f"python bel.py --resume {run_dir}" in out
-    assert os.path.exists(os.path.join(run_dir, "checkpoint.pt"))
-    time.sleep(1)
-    assert not any(os.path.exists(f"/proc/{k}") and open(f"/proc/{k}/stat").read().split()[2] != "Z" for k in kids)
+    ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+    assert ckpt["loop"]["env_steps"] > 800  # written at the stop, after the iteration that had begun
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1121,8 +1203,7 @@ def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
     run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
     ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
     assert ckpt["loop"]["env_steps"] == 400
-    for state in ckpt["offspring_states"]:
-        assert all(torch.isfinite(v).all() for v in state["critic"].values())
+    assert all(torch.isfinite(v).all() for v in ckpt["learner"]["critic"].values())
 
 
 def test_population_csv_records_brp_and_btt(first_run):
@@ -1191,19 +1272,6 @@ def test_plot_groups_runs_and_tables_final_and_best(first_run, tmp_path):
     assert (out / "diversity.png").exists() == has_mpl
 
 
-def test_killed_main_process_leaves_no_workers(tmp_path):
-    """kill -9 of the main process: its workers notice and exit within seconds, even mid-training."""
-    proc = start_parallel_run(tmp_path)
-    kids = wait_for_workers(proc)
-    time.sleep(2)
-    proc.kill()
-    proc.wait()
-    deadline = time.time() + 10
-    while time.time() < deadline and any(os.path.exists(f"/proc/{k}") for k in kids):
-        time.sleep(0.2)
-    assert not any(os.path.exists(f"/proc/{k}") for k in kids)
-
-
 @pytest.mark.parametrize("ablation", [["--brp-max-delta", "0"], ["--alpha", "0"], ["--recombine", "distill"]])
 def test_figure_3_ablations_run(ablation, tmp_path):
     """The ablations of Figure 3 run end to end; without BRP every offspring starts as the center."""
@@ -1220,10 +1288,9 @@ def test_bench_quick_runs_to_the_end():
                           timeout=240)
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = [line for line in proc.stdout.splitlines() if line.startswith("| ")]
-    cores = os.cpu_count()
-    # one throughput row per distinct configuration, and the --workers 2 ceiling on 2 cores
-    throughput = ["| 3"] * ((3 if cores > 1 else 2) + (cores == 2))
-    assert [line.split(".")[0] for line in lines[1:]] == ["| 1", "| 2", *throughput, "| 4", "| 5"]
+    assert [line.split(".")[0] for line in lines[1:]] == ["| 1", "| 2", "| 3", "| 3", "| 3", "| 4", "| 5"]
+    ratios = [float(re.search(r"\(([\d.]+)x\)", line).group(1)) for line in lines if line.startswith("| 3")]
+    assert ratios[0] == 1.0 and all(r > 0 for r in ratios)
 
 
 def test_play_video_writes_a_gif_or_says_why(first_run, tmp_path):
