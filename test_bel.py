@@ -735,6 +735,28 @@ def test_member_gradients_do_not_mix():
     assert all(torch.equal(w, v) for w, v in zip(a.critic.parameters(), b.critic.parameters()))
 
 
+def test_train_reads_nothing_back_per_step(monkeypatch):
+    """On a GPU, reading a tensor on the host waits for the device. Counted here on the CPU: the
+    reads that would wait (item, tolist, numpy, cpu, bool, float, int) in 30 steps of eq. 8
+    training are the one read of the mean losses at the end."""
+    torch.manual_seed(0)
+    agent = td3.TD3(OBS, ACT, LOW, HIGH, (8, 8), n=3, batch_size=8, policy_delay=2)
+    buf = fill_buffer(make_transitions([0, 1, 0, 0, 1, 0], 2))
+    loss = btt.btt_loss(td3_actor(1, OBS, ACT, (8, 8), low=LOW, high=HIGH), [0.1, 0.2, 0.3], 0.1, 1.0)
+    reads = []
+    for name in ("item", "tolist", "numpy", "cpu", "__bool__", "__float__", "__int__", "__index__"):
+        original = getattr(torch.Tensor, name)
+
+        def counted(self, *a, _original=original, _name=name, **k):
+            reads.append(_name)
+            return _original(self, *a, **k)
+
+        monkeypatch.setattr(torch.Tensor, name, counted)
+    agent.train(buf, 30, loss, torch.Generator().manual_seed(0), progress=lambda k: None)
+    monkeypatch.undo()
+    assert reads == ["tolist"]
+
+
 def test_member_actor_round_trip_is_exact():
     """Member i out as a plain Actor and an Actor in as member i are bit-exact; putting actors in
     gives them a fresh Adam and resets their targets to copies (the authors' new offspring)."""
@@ -1027,6 +1049,20 @@ def test_run_writes_its_files(first_run):
     assert np.isfinite(ret)
 
 
+def test_progress_lines_while_an_iteration_trains(tmp_path, capsys, monkeypatch):
+    """While an iteration trains: lines of updates done of the iteration's total, env steps, rate
+    and ETA, at most every bel.PROGRESS_SECONDS (here 0: after every update); none by default in
+    a run shorter than that."""
+    tiny_run(tmp_path / "default", "--total-steps", "800")
+    assert "updates of this iteration" not in capsys.readouterr().out
+    monkeypatch.setattr(bel, "PROGRESS_SECONDS", 0.0)
+    tiny_run(tmp_path / "every", "--total-steps", "800")  # warm-up 400 steps, one iteration of 2 x 200 updates
+    lines = [line for line in capsys.readouterr().out.splitlines() if "updates of this iteration" in line]
+    done = [int(re.search(r"gen 0: (\d+)/400 updates", line).group(1)) for line in lines]
+    assert done == list(range(1, 401))
+    assert all(re.search(r"steps 400/800 \| \d+ updates/s \| ETA \d+m\d\ds$", line) for line in lines)
+
+
 def test_same_seed_same_run(first_run, tmp_path):
     """Same seed, same CPU, one thread: the second run's evaluation returns are identical."""
     again = tiny_run(tmp_path)
@@ -1166,9 +1202,10 @@ def checkpointed_runs(tmp_path_factory):
     ("missing", "cannot read the checkpoint"),
     ("truncated", "cannot read the checkpoint"),
     ("other sizes", "does not match"),
+    ("older format", "older bel.py"),
 ])
 def test_bad_checkpoint_is_one_line_and_exit_2(checkpointed_runs, damage, message, tmp_path, capsys):
-    """A missing, partial or mismatched checkpoint: one clear line, exit code 2."""
+    """A missing, partial, mismatched or older-format checkpoint: one clear line, exit code 2."""
     import shutil
     run_dir = str(tmp_path / "run")
     shutil.copytree(checkpointed_runs[0], run_dir)
@@ -1178,8 +1215,12 @@ def test_bad_checkpoint_is_one_line_and_exit_2(checkpointed_runs, damage, messag
     elif damage == "truncated":
         data = open(ckpt, "rb").read()
         open(ckpt, "wb").write(data[:len(data) // 2])
-    else:
+    elif damage == "other sizes":
         shutil.copy(os.path.join(checkpointed_runs[1], "checkpoint.pt"), ckpt)
+    else:  # as written before the batched learner: no format in its metadata
+        state = torch.load(ckpt, weights_only=False)
+        del state["meta"]["format"]
+        torch.save(state, ckpt)
     with pytest.raises(SystemExit) as exit_info:
         bel.main(["--resume", run_dir])
     err = capsys.readouterr().err.strip().splitlines()
