@@ -19,11 +19,14 @@ import copy
 import csv
 import json
 import math
+import collections
 import os
 import platform
+import shutil
 import signal
 import sys
 import time
+import warnings
 from types import SimpleNamespace
 
 import gymnasium as gym
@@ -78,7 +81,10 @@ def build_parser():
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate, actor and critics")
     p.add_argument("--gamma", type=float, default=0.99)
     p.add_argument("--tau", type=float, default=0.005, help="polyak rate of the target networks")
-    p.add_argument("--expl-noise", type=float, default=0.1, help="exploration noise std, in half action ranges")
+    p.add_argument("--expl-noise", type=float, default=0.1,
+                   help="exploration noise std in action units, as the authors' (not scaled by the action range)")
+    p.add_argument("--policy-noise", type=float, default=0.2, help="TD3 target-policy noise std, in action units")
+    p.add_argument("--noise-clip", type=float, default=0.5, help="its clip, in action units")
     p.add_argument("--buffer-size", type=int, default=1_000_000)
     p.add_argument("--brp-states", type=int, default=256, help="buffer states on which BRP measures divergence")
     p.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
@@ -114,7 +120,7 @@ def parse_args(argv=None):
                  "buffer_size", "brp_states", "episodes"):
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    for name in ("brp_max_delta", "btt_max_delta", "alpha", "expl_noise"):
+    for name in ("brp_max_delta", "btt_max_delta", "alpha", "expl_noise", "policy_noise", "noise_clip"):
         if not getattr(args, name) >= 0:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     for name in ("sigma", "lr"):
@@ -161,21 +167,31 @@ def make_env(env_id, max_episode_steps=None, **kwargs):
     return env
 
 
+def random_action(space, generator):
+    """Uniform in the action bounds (the warm-up, TD3's random start steps)."""
+    low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
+    return low + (high - low) * torch.rand(low.shape, generator=generator)
+
+
+def noisy_action(action, std, space, generator):
+    """action + N(0, std^2) per dimension (std in action units), clipped to the bounds."""
+    noise = torch.randn(action.shape, generator=generator)
+    return torch.clamp(action + std * noise, torch.as_tensor(space.low), torch.as_tensor(space.high))
+
+
 def rollout(env, actor, noise_std=0.0, generator=None, frames=None):
-    """One episode of `actor`, with Gaussian noise of std noise_std * half range clipped to the bounds.
+    """One episode of `actor` (on the CPU), with exploration noise of std noise_std in action units.
 
     Returns (episode return, length, transitions as ReplayBuffer rows).
     """
-    low, high = actor.offset - actor.scale, actor.offset + actor.scale
     obs, _ = env.reset()
     steps, episode_return, done = [], 0.0, False
     while not done:
         with torch.no_grad():
-            action = actor(torch.as_tensor(obs, dtype=torch.float32, device=low.device))
-            if noise_std > 0:
-                noise = torch.randn(action.shape, generator=generator).to(low.device)
-                action = torch.clamp(action + noise_std * actor.scale * noise, low, high)
-        action = action.cpu().numpy()
+            action = actor(torch.as_tensor(obs, dtype=torch.float32))
+        if noise_std > 0:
+            action = noisy_action(action, noise_std, env.action_space, generator)
+        action = action.numpy()
         next_obs, reward, terminated, truncated, _ = env.step(action)
         if frames is not None:
             frames.append(env.render())
@@ -219,14 +235,37 @@ def make_run_dir(out, env_id, algo, seed):
             return path
         except FileExistsError:
             continue
+        except OSError as e:
+            raise UsageError(f"cannot create a run folder in --out {out!r} ({e.strerror}); give another --out") from None
     raise UsageError(f"could not create a new run folder in {out!r}")
 
 
+def write_error(path, e):
+    """A failed write (a full disk, say) as one line: the file, the cause, the free space there."""
+    try:
+        free = f"{shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free / 2**20:.0f} MiB free there"
+    except OSError:
+        free = "free space unknown"
+    cause = e.strerror if isinstance(e, OSError) and e.strerror else f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+    run_dir = os.path.dirname(path)
+    then = (f"the last good checkpoint stays: free some space, then python bel.py --resume {run_dir}"
+            if os.path.exists(os.path.join(run_dir, "checkpoint.pt")) else "the files written before it are complete")
+    return RunError(f"cannot write {path} ({cause}; {free}); {then}")
+
+
 def save_atomic(obj, path):
-    """torch.save to a temporary file, then rename: a reader never sees half a file."""
+    """torch.save to a temporary file, then rename: a reader never sees half a file. A failed
+    write removes its temporary file and leaves the previous file as it was."""
     tmp = path + ".tmp"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException as e:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        if isinstance(e, Exception):
+            raise write_error(path, e) from None
+        raise
 
 
 def versions():
@@ -241,8 +280,12 @@ def write_config(run_dir, args, algo, env, **extra):
                   action_low=space.low.tolist(), action_high=space.high.tolist(),
                   episode_limit=env.spec.max_episode_steps, versions=versions(), **extra)
     config.pop("resume", None)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(config, f, indent=2)
+    path = os.path.join(run_dir, "config.json")
+    try:
+        with open(path, "w") as f:
+            json.dump(config, f, indent=2)
+    except OSError as e:
+        raise write_error(path, e) from None
 
 
 class CsvLog:
@@ -250,24 +293,36 @@ class CsvLog:
     the checkpoint) are dropped, so the finished file equals that of a run done in one go."""
 
     def __init__(self, path, header, keep=None):
+        self.path = path
         rows = []
         if keep is not None and os.path.exists(path):
             with open(path, newline="") as f:
                 rows = [r for r in csv.DictReader(f) if keep(r)]
-        with open(path + ".tmp", "w", newline="") as f:  # then a rename: a kill never leaves half a file
-            writer = csv.DictWriter(f, header)
-            writer.writeheader()
-            writer.writerows(rows)
-        os.replace(path + ".tmp", path)
-        self.file = open(path, "a", newline="")
+        try:
+            with open(path + ".tmp", "w", newline="") as f:  # then a rename: a kill never leaves half a file
+                writer = csv.DictWriter(f, header)
+                writer.writeheader()
+                writer.writerows(rows)
+            os.replace(path + ".tmp", path)
+            self.file = open(path, "a", newline="")
+        except OSError as e:
+            if os.path.exists(path + ".tmp"):
+                os.remove(path + ".tmp")
+            raise write_error(path, e) from None
         self.writer = csv.DictWriter(self.file, header)
 
     def write(self, **row):
-        self.writer.writerow(row)
-        self.file.flush()
+        try:
+            self.writer.writerow(row)
+            self.file.flush()
+        except OSError as e:
+            raise write_error(self.path, e) from None
 
     def close(self):
-        self.file.close()
+        try:
+            self.file.close()
+        except OSError:
+            pass  # its rows were flushed, or their failure already reported
 
 
 EVAL_HEADER = ["steps", "generation", "updates", "wall_time", "update_time", "return_mean", "return_std"]
@@ -275,17 +330,52 @@ POPULATION_HEADER = ["generation", "offspring", "brp_target", "brp_divergence", 
                      "trained_divergence", "return"]
 
 
+def quiet_known_warnings():
+    """Silences exactly two messages that give the user nothing to act on, and nothing else:
+    gymnasium's DeprecationWarning that a -v4 env id is out of date (the -v4 MuJoCo ids are the
+    paper's and our default), and MuJoCo's compiler warning that the 'settotalmass' attribute of
+    those envs' XML is deprecated. Every other MuJoCo warning is printed as MuJoCo prints it."""
+    import mujoco
+
+    warnings.filterwarnings("ignore", message=r".*The environment \S+-v4 is out of date", category=DeprecationWarning)
+
+    def mujoco_warning(message):
+        if not message.startswith("compiler attribute 'settotalmass' is deprecated"):
+            print(f"WARNING: {message}\n", file=sys.stderr, flush=True)
+
+    mujoco.set_mju_user_warning(mujoco_warning)
+
+
+class RecentRate:
+    """Units per second over the last `keep` marks: an ETA from the recent pace, not the average
+    since the start. `restart` when a phase with another pace begins."""
+
+    def __init__(self, done=0, keep=5):
+        self.marks = collections.deque(maxlen=keep + 1)
+        self.restart(done)
+
+    def restart(self, done):
+        self.marks.clear()
+        self.marks.append((time.monotonic(), done))
+
+    def mark(self, done):
+        self.marks.append((time.monotonic(), done))
+        (t0, d0), (t1, d1) = self.marks[0], self.marks[-1]
+        return max(d1 - d0, 1e-9) / max(t1 - t0, 1e-9)
+
+
 def format_time(seconds):
     seconds = int(seconds)
     return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
 
 
-def check_finite(stats, actors, returns, generation):
-    """Stops the run at the first NaN or infinite loss, parameter or return, naming its offspring."""
+def check_finite(generation, stats, actors, returns=None):
+    """Stops the run at the first NaN or infinite loss, parameter or return, naming its offspring.
+    Called before the roll-outs too, so that no non-finite policy drives the simulator."""
     for i, actor in enumerate(actors):
         bad = [k for k, v in stats.items() if not math.isfinite(v[i])]
         bad += ["actor parameters"] if not all(torch.isfinite(p).all() for p in actor.parameters()) else []
-        bad += ["episode return"] if not math.isfinite(returns[i]) else []
+        bad += ["episode return"] if returns is not None and not math.isfinite(returns[i]) else []
         if bad:
             raise RunError(f"generation {generation}, offspring {i}: {', '.join(bad)} not finite; "
                            f"stopped, the last good checkpoint stays")
@@ -327,6 +417,12 @@ def run(args):
     warmup_env, eval_env = make_env(args.env, args.max_episode_steps), make_env(args.env, args.max_episode_steps)
     warmup_env.reset(seed=warmup_seed)
     eval_env.reset(seed=eval_seed)
+    if not args.resume:  # first, so that an --out that cannot be written stops the run before anything runs
+        run_dir = make_run_dir(args.out, args.env, algo, args.seed)
+        act_dims = eval_env.action_space.shape[0]
+        write_config(run_dir, args, algo, eval_env, threads_used=threads, noise_in_action_units={
+            "exploration": [args.expl_noise] * act_dims, "policy": [args.policy_noise] * act_dims,
+            "clip": [args.noise_clip] * act_dims})
     # Offspring i's own env and exploration noise; the learner's minibatches and target noise.
     envs = [make_env(args.env, args.max_episode_steps) for _ in range(n)]
     for i, env in enumerate(envs):
@@ -342,7 +438,8 @@ def run(args):
     torch.manual_seed(init_seed)
     center = Actor(obs_dim, act_dim, space.low, space.high, args.hidden)
     learner = TD3(obs_dim, act_dim, space.low, space.high, args.hidden, n=n, lr=args.lr, gamma=args.gamma,
-                  tau=args.tau, batch_size=args.batch_size, device=args.device)
+                  tau=args.tau, policy_noise=args.policy_noise, noise_clip=args.noise_clip,
+                  batch_size=args.batch_size, device=args.device)
     # The loop's state: all that a checkpoint holds besides networks, buffer and random streams.
     loop = SimpleNamespace(env_steps=0, generation=0, updates=0, next_eval=args.eval_every, since_tell=0,
                            lengths=[], update_time=0.0, wall_time=0.0, last_eval=float("nan"),
@@ -360,9 +457,6 @@ def run(args):
             gen.set_state(state)
         for env, state in zip([eval_env, *envs], ckpt["env_rngs"]):
             env_rng(env).state = state
-    else:
-        run_dir = make_run_dir(args.out, args.env, algo, args.seed)
-        write_config(run_dir, args, algo, eval_env, threads_used=threads)
     eval_log = CsvLog(os.path.join(run_dir, "eval.csv"), EVAL_HEADER,
                       keep=(lambda r: int(r["steps"]) <= loop.env_steps) if args.resume else None)
     pop_log = CsvLog(os.path.join(run_dir, "population.csv"), POPULATION_HEADER,
@@ -393,10 +487,9 @@ def run(args):
 
     if not args.resume:
         # Warm-up: uniformly random actions into the shared buffer.
-        low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
         obs, steps = warmup_env.reset()[0], []
         while loop.env_steps < min(args.warmup_steps, args.total_steps):
-            action = (low + (high - low) * torch.rand(act_dim, generator=main_gen)).numpy()
+            action = random_action(space, main_gen).numpy()
             next_obs, reward, terminated, truncated, _ = warmup_env.step(action)
             steps.append((obs, action, reward, next_obs, terminated))
             loop.env_steps += 1
@@ -432,7 +525,7 @@ def run(args):
         if not args.resume and (loop.env_steps >= loop.next_eval or loop.env_steps >= args.total_steps):
             evaluate_center()
             save_checkpoint()
-        train_start, train_start_steps = time.time(), loop.env_steps
+        rate = RecentRate(loop.env_steps)  # env steps per second over the last iterations
         while loop.env_steps < args.total_steps and not stop:
             # Train, then roll out: every learner takes one gradient step per env step of the whole
             # population (as the authors do), then runs one noisy episode whose return is its fitness.
@@ -445,9 +538,10 @@ def run(args):
                                   progress=lambda done: progress(done, n_updates, t_mono))
             loop.update_time += time.perf_counter() - t
             actors = [learner.get_actor(i) for i in range(n)]
+            check_finite(loop.generation, stats, actors)
             episodes = [rollout(env, actor, args.expl_noise, gen) for env, actor, gen in zip(envs, actors, noise_gens)]
             returns, loop.lengths = [e[0] for e in episodes], [e[1] for e in episodes]
-            check_finite(stats, actors, returns, loop.generation)
+            check_finite(loop.generation, stats, actors, returns)
             for _, _, rows in episodes:
                 buffer.extend(rows)
             loop.env_steps += sum(loop.lengths)
@@ -489,11 +583,12 @@ def run(args):
                 evaluate_center()
             if evaluated or stop:
                 save_checkpoint()
-            rate = (loop.env_steps - train_start_steps) / max(time.time() - train_start, 1e-9)
+            steps_per_s = rate.mark(loop.env_steps)
             last_line[0] = time.monotonic()
             print(f"steps {loop.env_steps}/{args.total_steps} ({min(100, 100 * loop.env_steps / args.total_steps):5.1f}%) | "
                   f"gen {loop.generation} | best fitness {max(returns):.1f} | eval {loop.last_eval:.1f} | "
-                  f"{rate:.1f} steps/s | ETA {format_time(max(args.total_steps - loop.env_steps, 0) / rate)}", flush=True)
+                  f"{steps_per_s:.1f} steps/s | ETA {format_time(max(args.total_steps - loop.env_steps, 0) / steps_per_s)}",
+                  flush=True)
     finally:
         signal.signal(signal.SIGINT, previous_handler)
         eval_log.close()
@@ -545,6 +640,7 @@ def play(args):
 
 
 def main(argv=None):
+    quiet_known_warnings()
     try:
         args = parse_args(argv)
         play(args) if args.play else run(args)

@@ -11,7 +11,9 @@ n = 1 is plain TD3.
 Critic: eq. 3 with TD3's three tricks (twin critics and the smaller target Q, target networks
 updated by polyak averaging, clipped noise on the target action). Actor: eq. 4, or the per-member
 loss the caller passes (BEL passes eq. 8, `btt.btt_loss`). Defaults are the authors' BEL
-settings: lr 1e-3, the actor updated at every critic step, polyak 0.005.
+settings: lr 1e-3, the actor updated at every critic step, polyak 0.005, and target-policy noise
+0.2 clipped at 0.5 in action units, as their code has it. Fujimoto's TD3 scales both by
+max_action; `main` below (the TD3 baseline) passes them scaled.
 
 On the CPU, call torch.set_flush_denormal(True) before torch starts its threads, as bel.py does
 (bel.set_threads): Adam's moments decay into subnormal floats, which slow the update by up to 12%.
@@ -128,7 +130,10 @@ class TD3:
                  batch_size=256, device="cpu"):
         self.n, self.obs_dim, self.act_dim, self.hidden = n, obs_dim, act_dim, tuple(hidden)
         self.lr, self.gamma, self.tau, self.batch_size, self.device = lr, gamma, tau, batch_size, device
-        self.policy_noise, self.noise_clip, self.policy_delay = policy_noise, noise_clip, policy_delay
+        # Target-policy noise std and clip in action units: numbers, or one per action dimension.
+        self.policy_noise = torch.as_tensor(policy_noise, dtype=torch.float32, device=device)
+        self.noise_clip = torch.as_tensor(noise_clip, dtype=torch.float32, device=device)
+        self.policy_delay = policy_delay
         self.action_low, self.action_high = np.asarray(action_low), np.asarray(action_high)
         self.low = torch.as_tensor(action_low, dtype=torch.float32, device=device)
         self.high = torch.as_tensor(action_high, dtype=torch.float32, device=device)
@@ -185,7 +190,7 @@ class TD3:
         obs, action, reward, next_obs, terminated = batch
         # Critic, eq. 3: y = r + gamma (1 - terminated) min_j Q'_j(s', clip(pi'(s') + noise)).
         with torch.no_grad():
-            noise = (noise * self.policy_noise).clamp(-self.noise_clip, self.noise_clip) * self.scale
+            noise = torch.clamp(noise * self.policy_noise, -self.noise_clip, self.noise_clip)
             next_action = torch.clamp(self.pi(self.actor_target, next_obs) + noise, self.low, self.high)
             y = reward + self.gamma * (1 - terminated) * self.q(self.critic_target, next_obs, next_action).amin(0)
         critic_loss = (self.q(self.critic, obs, action) - y).pow(2).mean((2, 3)).sum(0)  # MSE of Q1 + Q2
@@ -265,54 +270,78 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--total-steps", type=int, default=1_000_000)
     p.add_argument("--start-steps", type=int, default=25_000, help="uniformly random steps before training")
-    p.add_argument("--eval-every", type=int, default=10_000)
-    p.add_argument("--eval-episodes", type=int, default=10)
-    p.add_argument("--expl-noise", type=float, default=0.1, help="exploration noise std, in half action ranges")
+    p.add_argument("--eval-every", type=int, default=5_000, help="evaluate every this many env steps (Fujimoto's eval_freq)")
+    p.add_argument("--eval-episodes", type=int, default=10, help="noise-free episodes per evaluation")
+    p.add_argument("--expl-noise", type=float, default=0.1,
+                   help="exploration noise std, times max_action (half the action range), as Fujimoto's")
+    p.add_argument("--policy-noise", type=float, default=0.2, help="target-policy noise std, times max_action")
+    p.add_argument("--noise-clip", type=float, default=0.5, help="its clip, times max_action")
     p.add_argument("--batch-size", type=int, default=256)
     p.add_argument("--hidden", type=bel.positive_ints, default=(256, 256))
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--policy-delay", type=int, default=2)
     p.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
-    p.add_argument("--threads", type=int, default=None)
-    p.add_argument("--out", default="runs")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (None: torch's default)")
+    p.add_argument("--out", default="runs", help="folder for run directories")
+    bel.quiet_known_warnings()
     try:
         args = p.parse_args(argv)
         for name in ("total_steps", "eval_every", "eval_episodes", "batch_size", "policy_delay"):
             if getattr(args, name) < 1:
                 raise bel.UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-        if args.start_steps < 1 or args.expl_noise < 0 or args.lr <= 0:
-            raise bel.UsageError("--start-steps must be >= 1, --expl-noise >= 0 and --lr > 0")
+        if args.start_steps < 1 or min(args.expl_noise, args.policy_noise, args.noise_clip) < 0 or args.lr <= 0:
+            raise bel.UsageError("--start-steps must be >= 1, --expl-noise, --policy-noise and --noise-clip >= 0, "
+                                 "and --lr > 0")
         env, eval_env = (bel.make_env(args.env, args.max_episode_steps) for _ in range(2))
+        run_dir = bel.make_run_dir(args.out, args.env, "td3", args.seed)
     except bel.UsageError as e:
         print(f"td3.py: error: {e}", file=sys.stderr)
         sys.exit(2)
+    try:
+        return train_baseline(args, env, eval_env, run_dir)
+    except bel.RunError as e:
+        print(f"td3.py: error: {e}", file=sys.stderr)
+        sys.exit(1)
+
+
+def train_baseline(args, env, eval_env, run_dir):
+    import os
+    import time
+
+    import bel
+
     bel.set_threads(args.threads or torch.get_num_threads())
     init_seed, train_seed, env_seed, eval_seed, _ = bel.stream_seeds(args.seed, 0)
     torch.manual_seed(init_seed)
     gen = torch.Generator().manual_seed(train_seed)  # random start actions, exploration, minibatches
     space = env.action_space
     obs_dim, act_dim = env.observation_space.shape[0], space.shape[0]
+    max_action = (space.high - space.low) / 2  # Fujimoto's max_action, per dimension
     agent = TD3(obs_dim, act_dim, space.low, space.high, args.hidden, lr=args.lr, policy_delay=args.policy_delay,
+                policy_noise=args.policy_noise * max_action, noise_clip=args.noise_clip * max_action,
                 batch_size=args.batch_size)
     buffer = ReplayBuffer(obs_dim, act_dim, min(args.total_steps, 1_000_000))
-    run_dir = bel.make_run_dir(args.out, args.env, "td3", args.seed)
-    bel.write_config(run_dir, args, "td3", env, threads_used=torch.get_num_threads())
+    noise = {"exploration": args.expl_noise * max_action, "policy": args.policy_noise * max_action,
+             "clip": args.noise_clip * max_action}
+    bel.write_config(run_dir, args, "td3", env, threads_used=torch.get_num_threads(),
+                     noise_in_action_units={k: v.tolist() for k, v in noise.items()})
     log = bel.CsvLog(os.path.join(run_dir, "eval.csv"), bel.EVAL_HEADER)
     print(f"td3 on {args.env}, {args.total_steps} env steps -> {run_dir}", flush=True)
 
-    low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
+    expl_std = torch.as_tensor(noise["exploration"], dtype=torch.float32)
     obs, _ = env.reset(seed=env_seed)
     eval_env.reset(seed=eval_seed)
-    start, train_seconds = time.time(), 0.0
+    start, train_seconds, rate = time.time(), 0.0, bel.RecentRate()
     for t in range(args.total_steps):
         if t < args.start_steps:
-            action = low + (high - low) * torch.rand(act_dim, generator=gen)
+            action = bel.random_action(space, gen)
         else:
-            noise = torch.randn(act_dim, generator=gen) * args.expl_noise * agent.scale
-            action = torch.clamp(agent.act(obs)[0] + noise, low, high)
+            action = bel.noisy_action(agent.act(obs)[0], expl_std, space, gen)
         next_obs, reward, terminated, truncated, _ = env.step(action.numpy())
         buffer.add(obs, action, reward, next_obs, terminated)
         obs = env.reset()[0] if terminated or truncated else next_obs
+        if t == args.start_steps:
+            rate.restart(t)  # the training phase runs at its own pace
         if t >= args.start_steps:
             t0 = time.perf_counter()
             agent.train(buffer, 1, generator=gen)
@@ -323,9 +352,9 @@ def main(argv=None):
             log.write(steps=t + 1, generation=0, updates=agent.n_updates, wall_time=f"{time.time() - start:.2f}",
                       update_time=f"{train_seconds:.2f}", return_mean=f"{mean:.6f}", return_std=f"{std:.6f}")
             bel.save_atomic(actor.state_dict(), os.path.join(run_dir, "center.pt"))
-            rate = (t + 1) / (time.time() - start)
+            steps_per_s = rate.mark(t + 1)
             print(f"steps {t + 1}/{args.total_steps} ({100 * (t + 1) / args.total_steps:5.1f}%) | eval {mean:.1f} | "
-                  f"{rate:.1f} steps/s | ETA {bel.format_time((args.total_steps - t - 1) / rate)}", flush=True)
+                  f"{steps_per_s:.1f} steps/s | ETA {bel.format_time((args.total_steps - t - 1) / steps_per_s)}", flush=True)
     log.close()
     print(f"done in {bel.format_time(time.time() - start)}: {run_dir}", flush=True)
     return run_dir

@@ -12,6 +12,7 @@ checkpoints and exact resume, bad input.
 """
 import copy
 import csv
+import errno
 import json
 import math
 import os
@@ -512,9 +513,10 @@ def make_transitions(terminated, seed):
             for term in terminated]
 
 
-def hand_critic_loss(agent, transitions, gen, *, variant=None, clip_noise=True, clip_action=True,
+def hand_critic_loss(agent, transitions, gen, std, clip, *, variant=None, clip_noise=True, clip_action=True,
                      mask_terminal=True):
-    """Critic loss of eq. 3 with TD3's tricks, by hand, reproducing the draws of one train step."""
+    """Critic loss of eq. 3 with TD3's tricks, by hand, reproducing the draws of one train step;
+    target-policy noise std and clip in action units (numbers or one per action dimension)."""
     g = torch.Generator().set_state(gen.get_state())
     B = agent.batch_size
     idx = torch.randint(0, len(transitions), (1, B), generator=g)[0]
@@ -526,12 +528,12 @@ def hand_critic_loss(agent, transitions, gen, *, variant=None, clip_noise=True, 
     s2 = torch.tensor(np.array([r[3] for r in rows]), dtype=torch.float32)
     done = torch.tensor([[float(r[4])] for r in rows], dtype=torch.float32)
     low, high = torch.tensor(LOW, dtype=torch.float32), torch.tensor(HIGH, dtype=torch.float32)
-    scale = (high - low) / 2
+    std, clip = torch.tensor(std, dtype=torch.float32), torch.tensor(clip, dtype=torch.float32)
     with torch.no_grad():
-        eps = noise * agent.policy_noise
+        eps = noise * std
         if clip_noise:
-            eps = eps.clamp(-agent.noise_clip, agent.noise_clip)
-        a2 = policy(agent, agent.actor_target, s2) + eps * scale
+            eps = torch.max(torch.min(eps, clip), -clip)
+        a2 = policy(agent, agent.actor_target, s2) + eps
         if clip_action:
             a2 = torch.max(torch.min(a2, high), low)
         q1 = q_head(agent, agent.critic_target, 0, s2, a2)
@@ -541,32 +543,39 @@ def hand_critic_loss(agent, transitions, gen, *, variant=None, clip_noise=True, 
         return float(sum(((q_head(agent, agent.critic, h, s, a) - y) ** 2).mean() for h in range(2)))
 
 
-def make_agent(seed, policy_noise, batch_size=12):
+def make_agent(seed, policy_noise, noise_clip=0.5, batch_size=12):
     torch.manual_seed(seed)
     agent = td3.TD3(OBS, ACT, LOW, HIGH, hidden=(8, 8), lr=1e-3, gamma=0.9, tau=0.1,
-                    policy_noise=policy_noise, noise_clip=0.5, batch_size=batch_size)
+                    policy_noise=policy_noise, noise_clip=noise_clip, batch_size=batch_size)
     with torch.no_grad():  # push the target policy near its bounds so that a' must be clipped
         agent.actor_target.biases[-1][0, 0].copy_(torch.tensor([2.0, -2.0]))
     return agent
 
 
+# Target-policy noise (std, clip) in action units on bounds [-1, 1] x [0, 3] (half ranges 1, 1.5):
+# BEL's, absolute as in the authors' code, and Fujimoto's, 0.2 and 0.5 times max_action per dimension.
+NOISES = [(0.0, 0.5), (0.2, 0.5), (10.0, 0.5), ([0.2, 0.3], [0.5, 0.75])]
+
+
 @pytest.mark.parametrize("terminated", [[0, 0, 0, 0, 0], [1, 1, 1, 1, 1], [0, 1, 0, 1, 1]],
                          ids=["bootstrap", "terminal", "mixed"])
-@pytest.mark.parametrize("policy_noise", [0.0, 0.2, 10.0])
-def test_td3_critic_target(terminated, policy_noise):
-    """Eq. 3 + TD3: y = r + gamma (1 - term) min_j Q'_j(s', clip(pi'(s') + clip(noise) * scale, low, high))."""
-    agent = make_agent(0, policy_noise)
+@pytest.mark.parametrize("policy_noise, noise_clip", NOISES, ids=["none", "bel", "large", "fujimoto"])
+def test_td3_critic_target(terminated, policy_noise, noise_clip):
+    """Eq. 3 + TD3: y = r + gamma (1 - term) min_j Q'_j(s', clip(pi'(s') + clip(std * noise, +-c), low, high)),
+    std and c in action units, on action bounds that are not +-1."""
+    agent = make_agent(0, policy_noise, noise_clip)
     transitions = make_transitions(terminated, 1)
     buf = fill_buffer(transitions)
     gen = torch.Generator().manual_seed(2)
-    expected = hand_critic_loss(agent, transitions, gen)
+    expected = hand_critic_loss(agent, transitions, gen, policy_noise, noise_clip)
     got = agent.train(buf, 1, generator=gen)["critic_loss"][0]
     assert got == pytest.approx(expected, rel=1e-5)
 
 
 def test_td3_critic_target_is_sensitive_to_each_trick():
     """Eq. 3 + TD3 tricks: the hand target differs from variants without min, clips or terminal mask."""
-    agent = make_agent(0, 10.0, batch_size=32)
+    agent = make_agent(0, 10.0, noise_clip=0.1, batch_size=32)
+    noise = (10.0, 0.1)
     transitions = make_transitions([0, 1, 0, 1, 0, 0, 0, 0], 3)
     with torch.no_grad():  # shift Q2' so that it is the smaller head on some next states, not all
         s2 = torch.tensor(np.array([t[3] for t in transitions]), dtype=torch.float32)
@@ -575,20 +584,33 @@ def test_td3_critic_target_is_sensitive_to_each_trick():
         agent.critic_target.biases[-1][1] += gap.median()
     buf = fill_buffer(transitions)
     gen = torch.Generator().manual_seed(4)
-    expected = hand_critic_loss(agent, transitions, gen)
+    expected = hand_critic_loss(agent, transitions, gen, *noise)
     variants = {
-        "max_heads": hand_critic_loss(agent, transitions, gen, variant="max"),
-        "q1_only": hand_critic_loss(agent, transitions, gen, variant="q1"),
-        "q2_only": hand_critic_loss(agent, transitions, gen, variant="q2"),
-        "no_noise_clip": hand_critic_loss(agent, transitions, gen, clip_noise=False),
-        "no_action_clip": hand_critic_loss(agent, transitions, gen, clip_action=False),
-        "no_terminal_mask": hand_critic_loss(agent, transitions, gen, mask_terminal=False),
+        "max_heads": hand_critic_loss(agent, transitions, gen, *noise, variant="max"),
+        "q1_only": hand_critic_loss(agent, transitions, gen, *noise, variant="q1"),
+        "q2_only": hand_critic_loss(agent, transitions, gen, *noise, variant="q2"),
+        "no_noise_clip": hand_critic_loss(agent, transitions, gen, *noise, clip_noise=False),
+        "no_action_clip": hand_critic_loss(agent, transitions, gen, *noise, clip_action=False),
+        "no_terminal_mask": hand_critic_loss(agent, transitions, gen, *noise, mask_terminal=False),
     }
     got = agent.train(buf, 1, generator=gen)["critic_loss"][0]
     assert got == pytest.approx(expected, rel=1e-5)
     for name, value in variants.items():
         assert abs(value - expected) > 1e-3 * abs(expected), f"setup does not exercise {name}"
         assert got != pytest.approx(value, rel=1e-5), name
+
+
+def test_td3_target_noise_is_in_action_units():
+    """BEL's target-policy noise is absolute, as in the authors' code: on bounds whose half range is
+    not 1, the target matches std 0.2 and clip 0.5 in action units, not times the half range."""
+    agent = make_agent(0, 0.2, batch_size=64)
+    transitions = make_transitions([0, 0, 1, 0, 0, 0], 5)
+    gen = torch.Generator().manual_seed(6)
+    absolute = hand_critic_loss(agent, transitions, gen, 0.2, 0.5)
+    scaled = hand_critic_loss(agent, transitions, gen, [0.2, 0.3], [0.5, 0.75])  # times the half ranges 1, 1.5
+    assert abs(absolute - scaled) > 1e-4 * abs(absolute)
+    got = agent.train(fill_buffer(transitions), 1, generator=gen)["critic_loss"][0]
+    assert got == pytest.approx(absolute, rel=1e-6) and got != pytest.approx(scaled, rel=1e-6)
 
 
 def test_td3_target_networks_polyak():
@@ -619,10 +641,12 @@ def sequential_from_row(mlps, row):
 class PlainTD3:
     """One TD3 learner of section 3.2 written plainly, for the population tests: nn.Linear layers,
     two separate critics, torch's default (not fused) Adam, polyak and eq. 8 by hand. It starts
-    from the weights of member i of a td3.TD3 population."""
+    from the weights of member i of a td3.TD3 population, made with target-policy noise
+    `policy_noise` clipped at `noise_clip` (action units; td3.TD3's defaults)."""
 
-    def __init__(self, agent, i):
+    def __init__(self, agent, i, policy_noise=0.2, noise_clip=0.5):
         n = agent.n
+        self.policy_noise, self.noise_clip = policy_noise, noise_clip
         self.agent = agent
         self.actor, self.actor_t = (sequential_from_row(m, i) for m in (agent.actor, agent.actor_target))
         self.q = [sequential_from_row(agent.critic, h * n + i) for h in range(2)]
@@ -640,7 +664,7 @@ class PlainTD3:
         A = self.agent
         s, a, r, s2, done = batch
         with torch.no_grad():
-            eps = (noise * A.policy_noise).clamp(-A.noise_clip, A.noise_clip) * (self.high - self.low) / 2
+            eps = (noise * self.policy_noise).clamp(-self.noise_clip, self.noise_clip)
             a2 = torch.max(torch.min(self.pi(self.actor_t, s2) + eps, self.high), self.low)
             sa2 = torch.cat([s2, a2], -1)
             y = r + A.gamma * (1 - done) * torch.min(self.q_t[0](sa2), self.q_t[1](sa2))
@@ -1063,6 +1087,52 @@ def test_progress_lines_while_an_iteration_trains(tmp_path, capsys, monkeypatch)
     assert all(re.search(r"steps 400/800 \| \d+ updates/s \| ETA \d+m\d\ds$", line) for line in lines)
 
 
+def test_exploration_noise_is_in_action_units():
+    """BEL's exploration noise: action + N(0, 0.1^2) in action units (the authors'), clipped to the
+    bounds, on Pendulum (bounds +-2); not 0.1 times the half range."""
+    env = bel.make_env("Pendulum-v1", 30)
+    env.reset(seed=0)
+    actor = td3_actor(2, 3, 1, (8,), low=-2.0, high=2.0)
+    gen = torch.Generator().manual_seed(3)
+    g = torch.Generator().set_state(gen.get_state())
+    z = torch.stack([torch.randn(1, generator=g) for _ in range(30)])  # one draw per step, as in a roll-out
+    _, length, rows = bel.rollout(env, actor, 0.1, gen)
+    obs, action = rows[:, :3], rows[:, 3:4]
+    with torch.no_grad():
+        expected = torch.clamp(actor(obs) + 0.1 * z, -2.0, 2.0)
+    assert length == 30
+    torch.testing.assert_close(action, expected, rtol=0, atol=1e-6)
+    assert (action - actor(obs).detach()).abs().max() < 0.6  # 0.1 z, not 0.2 z
+
+
+@pytest.mark.parametrize("script", ["bel", "td3"])
+def test_noise_conventions_on_bounds_not_one(script, tmp_path):
+    """BEL's noise is the authors' (absolute), the TD3 baseline's Fujimoto's (times max_action, here
+    2): config.json records both in action units, and --help says which."""
+    common = ["--env", "Pendulum-v1", "--hidden", "8,8", "--batch-size", "8", "--eval-episodes", "1",
+              "--max-episode-steps", "50", "--threads", "1", "--out", str(tmp_path)]
+    if script == "bel":
+        run_dir = bel.run(bel.parse_args(common + ["--n-offspring", "2", "--warmup-steps", "100", "--total-steps", "200",
+                                                   "--eval-every", "100"]))
+        expected = {"exploration": [0.1], "policy": [0.2], "clip": [0.5]}
+    else:
+        run_dir = td3.main(common + ["--start-steps", "50", "--total-steps", "100", "--eval-every", "100"])
+        expected = {"exploration": [0.2], "policy": [0.4], "clip": [1.0]}
+    with open(os.path.join(run_dir, "config.json")) as f:
+        got = json.load(f)["noise_in_action_units"]
+    assert set(got) == set(expected) and all(got[k] == pytest.approx(v) for k, v in expected.items())
+    help_text = subprocess.run([sys.executable, f"{script}.py", "--help"], cwd=HERE, capture_output=True,
+                               text=True, timeout=120).stdout
+    assert ("in action units" if script == "bel" else "times max_action") in help_text
+
+
+def test_td3_evaluates_every_5000_steps_by_default():
+    """td3.py's default evaluation interval is Fujimoto's eval_freq, 5e3."""
+    help_text = subprocess.run([sys.executable, "td3.py", "--help"], cwd=HERE, capture_output=True, text=True,
+                               timeout=120).stdout
+    assert re.search(r"--eval-every EVAL_EVERY.*?\(default: (\d+)\)", help_text, re.S).group(1) == "5000"
+
+
 def test_same_seed_same_run(first_run, tmp_path):
     """Same seed, same CPU, one thread: the second run's evaluation returns are identical."""
     again = tiny_run(tmp_path)
@@ -1105,6 +1175,99 @@ def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0] and err[0].startswith("bel.py: error:")
     assert not os.listdir(tmp_path)
+
+
+@pytest.mark.parametrize("script", ["bel.py", "td3.py"])
+def test_out_that_cannot_be_created_is_one_line_and_exit_2(script, tmp_path):
+    """An --out through a file: one line naming it, exit code 2, before anything runs."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    proc = subprocess.run([sys.executable, script, "--out", str(blocker / "runs"), "--total-steps", "10"], cwd=HERE,
+                          capture_output=True, text=True, timeout=120)
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(err) == 1 and "cannot create a run folder" in err[0], proc.stderr
+    assert "Not a directory" in err[0] and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("code", [errno.EACCES, errno.EROFS], ids=["no permission", "read-only"])
+def test_out_without_permission_is_one_line_and_exit_2(code, tmp_path, capsys, monkeypatch):
+    """As root no folder refuses us, so the refusal is made: os.makedirs fails as the OS would."""
+    def refuse(path, *a, **k):
+        raise OSError(code, os.strerror(code), path)
+
+    monkeypatch.setattr(bel.os, "makedirs", refuse)
+    with pytest.raises(SystemExit) as exit_info:
+        bel.main(TINY + ["--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and len(err) == 1 and os.strerror(code) in err[0]
+
+
+def full_disk_at(monkeypatch, name, after=0):
+    """Makes the write of file `name` fail like a full disk, after `after` good writes of it: torch
+    writes part of the file, then raises, as torch.save does when the disk fills up."""
+    real_save, seen = torch.save, []
+
+    def save(obj, f, *a, **k):
+        if os.path.basename(str(f)) == name + ".tmp":
+            seen.append(f)
+            if len(seen) > after:
+                with open(f, "wb") as out:
+                    out.write(b"PK\x03\x04 part of a zip")
+                raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 64 vs 0")
+        return real_save(obj, f, *a, **k)
+
+    monkeypatch.setattr(torch, "save", save)
+
+
+@pytest.mark.parametrize("name", ["checkpoint.pt", "center.pt"])
+def test_full_disk_is_one_line_exit_1_and_resume_finishes_the_run(name, first_run, tmp_path, capsys, monkeypatch):
+    """A disk that fills up while a checkpoint or center.pt is written: one line naming the file and
+    the free space, exit code 1, no .tmp left, the last good checkpoint kept; --resume then ends the
+    run as the run done in one go (first_run, the same settings)."""
+    full_disk_at(monkeypatch, name, after=1)
+    with pytest.raises(SystemExit) as exit_info:
+        bel.main(TINY + ["--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
+    assert exit_info.value.code == 1 and len(err) == 1, err
+    assert f"cannot write {os.path.join(run_dir, name)}" in err[0] and "MiB free there" in err[0]
+    assert not [f for f in os.listdir(run_dir) if f.endswith(".tmp")]
+    assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["loop"]["env_steps"] == 400
+    monkeypatch.undo()
+    bel.main(["--resume", run_dir])
+    for log in ("eval.csv", "population.csv"):
+        assert read_rows(run_dir, log) == read_rows(first_run, log)
+
+
+def test_full_disk_on_a_csv_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch):
+    def no_space(self, row):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(csv.DictWriter, "writerow", no_space)
+    with pytest.raises(SystemExit) as exit_info:
+        bel.main(TINY + ["--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 1 and len(err) == 1
+    assert "eval.csv (No space left on device;" in err[0]
+
+
+def test_the_smoke_command_prints_no_library_warnings(tmp_path):
+    """The README's smoke run shows none of gymnasium's -v4 and MuJoCo's settotalmass warnings; other
+    warnings still come through (checked: another DeprecationWarning, another MuJoCo warning)."""
+    smoke = ["--n-offspring", "2", "--hidden", "16,16", "--batch-size", "16", "--warmup-steps", "400",
+             "--total-steps", "800", "--eval-every", "400", "--eval-episodes", "2", "--max-episode-steps", "200",
+             "--threads", "1", "--out", str(tmp_path)]
+    proc = subprocess.run([sys.executable, "bel.py", *smoke], cwd=HERE, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    assert all(line.startswith(("bel on", "steps ", "done in")) for line in proc.stdout.splitlines())
+    others = ("import warnings, mujoco, numpy as np, bel; bel.quiet_known_warnings(); "
+              "warnings.warn('another', DeprecationWarning); "
+              "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><joint type=\"slide\"/>"
+              "<geom size=\"0.1\"/></body></worldbody></mujoco>'); d = mujoco.MjData(m); d.qvel[0] = np.nan; "
+              "mujoco.mj_step(m, d)")
+    proc = subprocess.run([sys.executable, "-W", "always", "-c", others], cwd=HERE, capture_output=True, text=True,
+                          timeout=120)
+    assert "another" in proc.stderr and "Nan, Inf or huge value in QVEL" in proc.stderr
 
 
 def test_bad_input_from_the_shell_has_no_traceback(tmp_path):
