@@ -401,7 +401,7 @@ def test_btt_penalty_minimiser_reaches_target(factor):
 
 @pytest.mark.parametrize("n", [1, 2, 3, 5, 10])
 def test_rank_weights(n):
-    """Appendix 0.1: w_i = ln((n+1)/i) / sum_j ln((n+1)/j), decreasing in rank, summing to 1."""
+    """Rank weights (the authors' code): w_i = ln((n+1)/i) / sum_j ln((n+1)/j), decreasing in rank, summing to 1."""
     w = recombine.rank_weights(n)
     assert w.tolist() == pytest.approx(hand_rank_weights(n), rel=1e-12, abs=1e-15)
     assert float(w.sum()) == pytest.approx(1.0, abs=1e-12)
@@ -415,7 +415,7 @@ def make_population(n, seed, hidden=(8,)):
 
 @pytest.mark.parametrize("n,seed", [(2, 0), (5, 1), (7, 2)])
 def test_recombine_weighted_sum_by_rank(n, seed):
-    """Appendix 0.1: new center = sum_i w_i theta_i, theta_i ranked by return (best first), any input order."""
+    """Linear recombination (section 4.1): new center = sum_i w_i theta_i, theta_i ranked by return (best first), any input order."""
     actors = make_population(n, seed)
     g = torch.Generator().manual_seed(seed)
     returns = (torch.randn(n, generator=g, dtype=torch.float64) * 100).tolist()
