@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 import bel
+import plumbing
 from brp import brp, divergence
 from btt import btt_loss
 from td3 import TD3, Actor, ReplayBuffer, transition_rows
@@ -115,7 +116,7 @@ def random_transitions(n, seed=0):
 
 def bench_update(rows, hidden, batch, block, repeats):
     """Seconds per update, ours and the reference, alternating blocks in one process, one thread."""
-    bel.set_threads(1)
+    plumbing.set_threads(1)
     buffer = ReplayBuffer(OBS, ACT, len(rows))
     buffer.extend(rows)
     obs, action, reward, next_obs, terminated = (x.numpy() for x in torch.split(rows, buffer.columns, dim=1))
@@ -140,7 +141,7 @@ def bench_update(rows, hidden, batch, block, repeats):
 
 def bench_brp(rows, hidden, repeats, n=5, max_delta=0.1, eps=5e-3):
     """Median seconds for Algorithm 1 with n offspring, and the share within eps (checked here)."""
-    bel.set_threads(1)
+    plumbing.set_threads(1)
     times, hits, total = [], 0, 0
     for rep in range(repeats):
         torch.manual_seed(rep)
@@ -178,7 +179,7 @@ def bench_throughput(rows, hidden, batch, n_updates, repeats, n=5):
     gen = torch.Generator().manual_seed(0)
 
     def generation(threads, jobs, k):
-        bel.set_threads(threads)
+        plumbing.set_threads(threads)
         t = time.perf_counter()
         for learner, tg in jobs:
             learner.train(buffer, k, btt_loss(center, tg, 0.1, 1.0), gen)
@@ -226,7 +227,7 @@ def bench_run(argv):
     """A short BEL run: (wall seconds, seconds in gradient updates) from its last eval.csv row."""
     with tempfile.TemporaryDirectory() as out:
         t = time.perf_counter()
-        run_dir = bel.run(bel.parse_args(argv + ["--out", out]))
+        run_dir = bel.train(bel.parse_args(argv + ["--out", out]))
         wall = time.perf_counter() - t
         with open(os.path.join(run_dir, "eval.csv")) as f:
             last = list(csv.DictReader(f))[-1]
@@ -237,7 +238,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="small sizes and few repeats, in seconds")
     quick = p.parse_args().quick
-    bel.set_threads(1)  # as bel.py does: subnormals flushed to zero before torch starts its threads
+    plumbing.set_threads(1)  # as bel.py does: subnormals flushed to zero before torch starts its threads
     hidden, batch = ((64, 64), 64) if quick else ((256, 256), 256)
     sizes = [(64, 64)] if quick else [(256, 256), (64, 64)]
     run_argv = (["--hidden", "64,64", "--batch-size", "64", "--total-steps", "1500", "--warmup-steps", "1000",

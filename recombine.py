@@ -1,7 +1,6 @@
 """Selection (section 4.1): rank weights and linear recombination as in the authors' code (our copy of the
 paper ends at its conclusion), and eq. 9 distillation (section 5.2)."""
 import copy
-import math
 
 import torch
 from torch import nn

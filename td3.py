@@ -13,7 +13,10 @@ updated by polyak averaging, clipped noise on the target action). Actor: eq. 4, 
 loss the caller passes (BEL passes eq. 8, `btt.btt_loss`). Defaults are the authors' BEL
 settings: lr 1e-3, the actor updated at every critic step, polyak 0.005, and target-policy noise
 0.2 clipped at 0.5 in action units, as their code has it. Fujimoto's TD3 scales both by
-max_action; `main` below (the TD3 baseline) passes them scaled.
+max_action; td3_baseline.py (the TD3 baseline) passes them scaled.
+
+This file needs only torch and numpy: copy it alone, and `TD3(obs_dim, act_dim, low, high)` is one
+plain TD3 learner.
 
 On the CPU, call torch.set_flush_denormal(True) before torch starts its threads, as bel.py does
 (bel.set_threads): Adam's moments decay into subnormal floats, which slow the update by up to 12%.
@@ -245,120 +248,3 @@ class TD3:
         self.n_updates = state["n_updates"]
 
     NETS = ("actor", "actor_target", "critic", "critic_target", "actor_opt", "critic_opt")
-
-
-def main(argv=None):
-    """python td3.py --env HalfCheetah-v4: the TD3 baseline with Fujimoto's published defaults.
-
-    Writes the same run folder as bel.py (config.json, eval.csv, center.pt: the evaluated actor).
-    """
-    import argparse
-    import os
-    import sys
-    import time
-
-    import bel  # the run plumbing (env checks, evaluation, files); bel imports this module's classes
-
-    p = argparse.ArgumentParser(description="TD3 baseline (Fujimoto et al. 2018, published defaults)",
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-
-    def usage_error(message):
-        raise bel.UsageError(f"{message} (see python td3.py --help)")
-
-    p.error = usage_error
-    p.add_argument("--env", default="HalfCheetah-v4")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--total-steps", type=int, default=1_000_000)
-    p.add_argument("--start-steps", type=int, default=25_000, help="uniformly random steps before training")
-    p.add_argument("--eval-every", type=int, default=5_000, help="evaluate every this many env steps (Fujimoto's eval_freq)")
-    p.add_argument("--eval-episodes", type=int, default=10, help="noise-free episodes per evaluation")
-    p.add_argument("--expl-noise", type=float, default=0.1,
-                   help="exploration noise std, times max_action (half the action range), as Fujimoto's")
-    p.add_argument("--policy-noise", type=float, default=0.2, help="target-policy noise std, times max_action")
-    p.add_argument("--noise-clip", type=float, default=0.5, help="its clip, times max_action")
-    p.add_argument("--batch-size", type=int, default=256)
-    p.add_argument("--hidden", type=bel.positive_ints, default=(256, 256))
-    p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--policy-delay", type=int, default=2)
-    p.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (None: torch's default)")
-    p.add_argument("--out", default="runs", help="folder for run directories")
-    bel.quiet_known_warnings()
-    try:
-        args = p.parse_args(argv)
-        for name in ("total_steps", "eval_every", "eval_episodes", "batch_size", "policy_delay"):
-            if getattr(args, name) < 1:
-                raise bel.UsageError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-        if args.start_steps < 1 or min(args.expl_noise, args.policy_noise, args.noise_clip) < 0 or args.lr <= 0:
-            raise bel.UsageError("--start-steps must be >= 1, --expl-noise, --policy-noise and --noise-clip >= 0, "
-                                 "and --lr > 0")
-        env, eval_env = (bel.make_env(args.env, args.max_episode_steps) for _ in range(2))
-        run_dir = bel.make_run_dir(args.out, args.env, "td3", args.seed)
-    except bel.UsageError as e:
-        print(f"td3.py: error: {e}", file=sys.stderr)
-        sys.exit(2)
-    try:
-        return train_baseline(args, env, eval_env, run_dir)
-    except bel.RunError as e:
-        print(f"td3.py: error: {e}", file=sys.stderr)
-        sys.exit(1)
-
-
-def train_baseline(args, env, eval_env, run_dir):
-    import os
-    import time
-
-    import bel
-
-    bel.set_threads(args.threads or torch.get_num_threads())
-    init_seed, train_seed, env_seed, eval_seed, _ = bel.stream_seeds(args.seed, 0)
-    torch.manual_seed(init_seed)
-    gen = torch.Generator().manual_seed(train_seed)  # random start actions, exploration, minibatches
-    space = env.action_space
-    obs_dim, act_dim = env.observation_space.shape[0], space.shape[0]
-    max_action = (space.high - space.low) / 2  # Fujimoto's max_action, per dimension
-    agent = TD3(obs_dim, act_dim, space.low, space.high, args.hidden, lr=args.lr, policy_delay=args.policy_delay,
-                policy_noise=args.policy_noise * max_action, noise_clip=args.noise_clip * max_action,
-                batch_size=args.batch_size)
-    buffer = ReplayBuffer(obs_dim, act_dim, min(args.total_steps, 1_000_000))
-    noise = {"exploration": args.expl_noise * max_action, "policy": args.policy_noise * max_action,
-             "clip": args.noise_clip * max_action}
-    bel.write_config(run_dir, args, "td3", env, threads_used=torch.get_num_threads(),
-                     noise_in_action_units={k: v.tolist() for k, v in noise.items()})
-    log = bel.CsvLog(os.path.join(run_dir, "eval.csv"), bel.EVAL_HEADER)
-    print(f"td3 on {args.env}, {args.total_steps} env steps -> {run_dir}", flush=True)
-
-    expl_std = torch.as_tensor(noise["exploration"], dtype=torch.float32)
-    obs, _ = env.reset(seed=env_seed)
-    eval_env.reset(seed=eval_seed)
-    start, train_seconds, rate = time.time(), 0.0, bel.RecentRate()
-    for t in range(args.total_steps):
-        if t < args.start_steps:
-            action = bel.random_action(space, gen)
-        else:
-            action = bel.noisy_action(agent.act(obs)[0], expl_std, space, gen)
-        next_obs, reward, terminated, truncated, _ = env.step(action.numpy())
-        buffer.add(obs, action, reward, next_obs, terminated)
-        obs = env.reset()[0] if terminated or truncated else next_obs
-        if t == args.start_steps:
-            rate.restart(t)  # the training phase runs at its own pace
-        if t >= args.start_steps:
-            t0 = time.perf_counter()
-            agent.train(buffer, 1, generator=gen)
-            train_seconds += time.perf_counter() - t0
-        if (t + 1) % args.eval_every == 0 or t + 1 == args.total_steps:
-            actor = agent.get_actor(0)
-            mean, std = bel.evaluate(eval_env, actor, args.eval_episodes)
-            log.write(steps=t + 1, generation=0, updates=agent.n_updates, wall_time=f"{time.time() - start:.2f}",
-                      update_time=f"{train_seconds:.2f}", return_mean=f"{mean:.6f}", return_std=f"{std:.6f}")
-            bel.save_atomic(actor.state_dict(), os.path.join(run_dir, "center.pt"))
-            steps_per_s = rate.mark(t + 1)
-            print(f"steps {t + 1}/{args.total_steps} ({100 * (t + 1) / args.total_steps:5.1f}%) | eval {mean:.1f} | "
-                  f"{steps_per_s:.1f} steps/s | ETA {bel.format_time((args.total_steps - t - 1) / steps_per_s)}", flush=True)
-    log.close()
-    print(f"done in {bel.format_time(time.time() - start)}: {run_dir}", flush=True)
-    return run_dir
-
-
-if __name__ == "__main__":
-    main()

@@ -1,13 +1,14 @@
 """Tests of BEL (Chen & He, CoRL 2022), each property of the paper against an independent computation.
 
-Components (brute force, hand formulas, closed forms):
+Components, in the paper's order (brute force, hand formulas, closed forms):
+td3.py        TD3 critic target, the population = n plain learners, replay buffer  section 3.2
 brp.py        eq. 5 (sensitivity), eq. 6/7 and Algorithm 1 (perturb, brp)      section 4.2
 btt.py        eq. 8 (behaviour potential well)                                 section 4.3
 recombine.py  rank weights, linear recombination, eq. 9 distillation           sections 4.1, 5.2
-td3.py        TD3 critic target, the population = n plain learners, replay buffer  section 3.2
 delayed_env   DelayedHalfCheetah: reward released every 20 steps               section 5.2
+and that each of them copies out alone.
 
-End to end (bel.py, td3.py, plot.py, bench.py): run files, reproducibility, progress, Ctrl-C,
+End to end (bel.py, td3_baseline.py, plot.py, bench.py): run files, reproducibility, progress, Ctrl-C,
 checkpoints and exact resume, bad input.
 """
 import copy
@@ -20,7 +21,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 
 import gymnasium as gym
 import numpy as np
@@ -35,9 +35,11 @@ import btt
 import delayed_env
 import recombine
 import td3
+import td3_baseline
+import plumbing
 from td3 import Actor
 
-bel.set_threads(torch.get_num_threads())  # as bel.py and td3.py do first: in-process runs below flush subnormals too
+plumbing.set_threads(torch.get_num_threads())  # as bel.py and td3.py do first: in-process runs below flush subnormals too
 
 
 # ----------------------------------------------------------------------------------------------
@@ -116,360 +118,6 @@ def snapshot(module):
 def hand_rank_weights(n):
     raw = [math.log((n + 1) / i) for i in range(1, n + 1)]
     return [r / sum(raw) for r in raw]
-
-
-# ----------------------------------------------------------------------------------------------
-# Eq. 5: sensitivity
-# ----------------------------------------------------------------------------------------------
-
-MLP_CASES = [(seed, depth, act, final_tanh)
-             for seed, (depth, act, final_tanh) in enumerate(
-                 [(1, nn.ReLU, False), (2, nn.ReLU, False), (3, nn.ReLU, True),
-                  (1, nn.Tanh, True), (2, nn.Tanh, False), (3, nn.Tanh, True)])]
-
-
-@pytest.mark.parametrize("seed,depth,act,final_tanh", MLP_CASES)
-def test_sensitivity_matches_brute_force_on_random_mlps(seed, depth, act, final_tanh):
-    """Eq. 5: sens = sqrt(sum_k (sum_i |d pi(s_i)_k / d theta|)^2), flat in parameters_to_vector order."""
-    actor = random_mlp(seed, depth, act, final_tanh, no_bias_layer=(seed % 2 == 1))
-    states = torch.randn(7, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(100 + seed))
-    got = brp.sensitivity(actor, states)
-    expected = brute_force_sensitivity(actor, states)
-    assert got.shape == expected.shape == (sum(p.numel() for p in actor.parameters()),)
-    torch.testing.assert_close(got.double(), expected, rtol=1e-10, atol=1e-12)
-
-
-class _OutOfOrder(nn.Module):
-    """Layers registered in another order than the forward pass applies them."""
-
-    def __init__(self):
-        super().__init__()
-        torch.manual_seed(5)
-        self.second, self.first = nn.Linear(4, 3), nn.Linear(5, 4)
-
-    def forward(self, x):
-        return self.second(torch.tanh(self.first(x)))
-
-
-def _td3_actor():
-    torch.manual_seed(3)
-    return td3.Actor(4, 3, np.array([-2.0, 0.0, -0.5]), np.array([1.0, 3.0, 0.5]), (6, 5))
-
-
-@pytest.mark.parametrize("make, in_dim", [(_td3_actor, 4), (_OutOfOrder, 5)], ids=["td3_actor", "out_of_order"])
-def test_sensitivity_matches_brute_force_on_other_modules(make, in_dim):
-    """Eq. 5 on td3.Actor (tanh output scaled and offset by buffers) and on a module whose
-    nn.Linear layers are registered out of forward order."""
-    actor = make().double()
-    states = torch.randn(6, in_dim, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
-    torch.testing.assert_close(brp.sensitivity(actor, states).double(),
-                               brute_force_sensitivity(actor, states), rtol=1e-10, atol=1e-12)
-
-
-class _ExtraParam(nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.lin = nn.Linear(3, 2)
-        self.gain = nn.Parameter(torch.ones(2))
-
-    def forward(self, x):
-        return self.lin(x) * self.gain
-
-
-@pytest.mark.parametrize("make", [
-    lambda: nn.Sequential(nn.Linear(3, 4), nn.LayerNorm(4), nn.Linear(4, 2)),
-    _ExtraParam,
-], ids=["layernorm", "raw_parameter"])
-def test_sensitivity_rejects_non_linear_parameters(make):
-    """Eq. 5 via linear-layer hooks is only exact for MLPs of nn.Linear: others must raise ValueError."""
-    with pytest.raises(ValueError):
-        brp.sensitivity(make(), torch.randn(4, 3))
-
-
-# ----------------------------------------------------------------------------------------------
-# Eq. 7: divergence
-# ----------------------------------------------------------------------------------------------
-
-@pytest.mark.parametrize("shape", [(1, 1), (5, 3), (16, 6)])
-def test_divergence_matches_hand_loop(shape):
-    """Eq. 7: d = sqrt(1/N sum_k E_s[(a - b)^2]), checked with an explicit loop."""
-    g = torch.Generator().manual_seed(sum(shape))
-    a = torch.randn(shape, dtype=torch.float64, generator=g)
-    b = torch.randn(shape, dtype=torch.float64, generator=g)
-    assert brp.divergence(a, b).item() == pytest.approx(eq7_loop(a, b), rel=1e-12)
-
-
-def test_divergence_gradient():
-    """Eq. 7 is differentiable: gradcheck against finite differences, and finite at a == b."""
-    g = torch.Generator().manual_seed(0)
-    a = torch.randn(6, 3, dtype=torch.float64, generator=g, requires_grad=True)
-    b = torch.randn(6, 3, dtype=torch.float64, generator=g, requires_grad=True)
-    assert torch.autograd.gradcheck(brp.divergence, (a, b))
-    same = a.detach().clone().requires_grad_(True)
-    brp.divergence(same, a.detach()).backward()
-    assert torch.isfinite(same.grad).all()
-
-
-# ----------------------------------------------------------------------------------------------
-# Algorithm 1 / eq. 6: perturb and brp
-# ----------------------------------------------------------------------------------------------
-
-PERTURB_ACTORS = {
-    "relu1": lambda: random_mlp(11, 1, nn.ReLU, False, dtype=torch.float32),
-    "relu2": lambda: random_mlp(12, 2, nn.ReLU, False, dtype=torch.float32),
-    "relu3_tanh": lambda: random_mlp(13, 3, nn.ReLU, True, dtype=torch.float32),
-    "tanh2": lambda: random_mlp(14, 2, nn.Tanh, False, dtype=torch.float32),
-    "tanh3_tanh": lambda: random_mlp(15, 3, nn.Tanh, True, dtype=torch.float32),
-    "td3_actor_a": lambda: td3_actor(16),
-    "td3_actor_b": lambda: td3_actor(17),
-}
-
-
-@pytest.mark.parametrize("eps_index,eps", enumerate([5e-3, 1e-4, 1e-5]))
-@pytest.mark.parametrize("actor_index,name", enumerate(PERTURB_ACTORS))
-def test_perturb_reaches_target_divergence(actor_index, name, eps_index, eps):
-    """Algorithm 1 lines 4-13: the offspring's eq. 7 divergence is within eps of the target."""
-    actor = PERTURB_ACTORS[name]()
-    in_dim = actor[0].in_features if isinstance(actor, nn.Sequential) else 17
-    g = torch.Generator().manual_seed(10 * actor_index + eps_index)
-    states = torch.randn(128, in_dim, generator=g)
-    before = snapshot(actor)
-    targets = (1.0 - torch.rand(3, generator=g, dtype=torch.float64)).tolist()  # in (0, 1]
-    for target in targets:
-        child = brp.perturb(actor, states, target, eps=eps, generator=g)
-        assert child is not actor
-        assert torch.isfinite(flat(child)).all()
-        d = eq7_numpy(actor, child, states)
-        # tiny slack for float32 rounding of the network outputs' mean of squares
-        assert abs(d - target) <= eps + 1e-6 * target, (target, d)
-        assert_unchanged(actor, before)
-
-
-def test_perturb_direction_is_r_z_over_sens_and_keeps_insensitive_parameters():
-    """Eq. 6: child = theta + r z / Sens, z ~ N(0, I); parameters with sens = 0 (dead ReLU) stay put."""
-    torch.manual_seed(5)
-    actor = nn.Sequential(nn.Linear(4, 6), nn.ReLU(), nn.Linear(6, 6), nn.ReLU(), nn.Linear(6, 2)).double()
-    with torch.no_grad():
-        actor[0].bias[2] = -1e3  # hidden unit 2 is dead on every state
-    states = torch.randn(64, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
-    sens = brute_force_sensitivity(actor, states)
-    # Indices of the dead unit's incoming weights, its bias, and its outgoing weights.
-    n_w1, n_b1 = actor[0].weight.numel(), actor[0].bias.numel()
-    w1_idx = torch.arange(2 * 4, 3 * 4)
-    b1_idx = torch.tensor([n_w1 + 2])
-    w2_idx = n_w1 + n_b1 + torch.arange(6) * 6 + 2
-    dead = torch.cat([w1_idx, b1_idx, w2_idx])
-    assert (sens[dead] == 0).all()
-
-    g = torch.Generator().manual_seed(7)
-    z = torch.randn(sens.shape, generator=torch.Generator().set_state(g.get_state()), dtype=torch.float64)
-    theta = flat(actor)
-    child = brp.perturb(actor, states, 0.3, eps=1e-4, generator=g)
-    delta = flat(child) - theta
-    assert torch.isfinite(delta).all()
-    assert (delta[dead] == 0).all()
-    live = sens > 0
-    assert live.sum() > len(dead)
-    scaled = delta[live] * sens[live] / z[live]  # r, the same for every live parameter
-    r = scaled.mean()
-    assert r > 0
-    torch.testing.assert_close(scaled, torch.full_like(scaled, r.item()), rtol=1e-8, atol=0)
-    assert abs(eq7_numpy(actor, child, states) - 0.3) <= 1e-4
-
-
-def test_perturb_target_zero_is_exact_copy():
-    """Algorithm 1 with Delta_i = 0: the offspring has exactly the center's parameters."""
-    actor = td3_actor(20, hidden=(16, 16))
-    states = torch.randn(32, 17, generator=torch.Generator().manual_seed(0))
-    child = brp.perturb(actor, states, 0.0, generator=torch.Generator().manual_seed(1))
-    assert child is not actor
-    assert torch.equal(flat(child), flat(actor))
-    with torch.no_grad():
-        next(child.parameters()).add_(1.0)
-    assert not torch.equal(flat(child), flat(actor))  # a copy, not shared storage
-
-
-def check_stratified(targets, n, max_delta, floor=0.01):
-    """Sorted targets fall one per bin [j, j+1] * max_delta / n, after the authors' clip at 0.01
-    (applied only when max_delta exceeds it)."""
-    f = floor if max_delta > floor else 0.0
-    assert len(targets) == n
-    for j, t in enumerate(sorted(targets)):
-        assert 0.0 <= t <= max_delta
-        lo, hi = max(j * max_delta / n, f), max((j + 1) * max_delta / n, f)
-        assert lo - 1e-12 <= t <= hi + 1e-12, (j, t, lo, hi)
-
-
-@pytest.mark.parametrize("n,max_delta,seed", [(5, 0.1, 0), (5, 0.1, 1), (4, 0.5, 2), (5, 0.02, 3), (3, 1.0, 4)])
-def test_brp_offspring_and_stratified_targets(n, max_delta, seed):
-    """Algorithm 1: n offspring, targets stratified-uniform on [0, Delta_max], each reached within eps."""
-    center = td3_actor(30 + seed, hidden=(32, 32))
-    g = torch.Generator().manual_seed(seed)
-    states = torch.randn(64, 17, generator=g)
-    before = snapshot(center)
-    eps = 1e-3
-    offspring, targets = brp.brp(center, states, n, max_delta, eps=eps, generator=g)
-    assert len(offspring) == len(targets) == n
-    check_stratified(targets, n, max_delta)
-    for child, t in zip(offspring, targets):
-        assert abs(eq7_numpy(center, child, states) - t) <= eps + 1e-6
-    assert_unchanged(center, before)
-
-
-@pytest.mark.parametrize("seed", range(20))
-def test_stratified_targets_one_per_bin(seed):
-    """Algorithm 1 line 4 (authors' stratified variant): sorted targets fall one per equal bin."""
-    g = torch.Generator().manual_seed(seed)
-    n = int(torch.randint(1, 9, (1,), generator=g))
-    max_delta = float(torch.rand(1, generator=g)) * 2
-    check_stratified(brp.stratified_targets(n, max_delta, g), n, max_delta)
-
-
-def test_brp_max_delta_zero_gives_copies_and_negative_raises():
-    """Algorithm 1 with Delta_max = 0 (no BRP, fig. 3a): offspring are exact copies; Delta_max < 0 is an error."""
-    center = td3_actor(40, hidden=(16, 16))
-    states = torch.randn(32, 17, generator=torch.Generator().manual_seed(0))
-    offspring, targets = brp.brp(center, states, 4, 0.0, generator=torch.Generator().manual_seed(1))
-    assert targets == [0.0] * 4
-    for child in offspring:
-        assert child is not center and torch.equal(flat(child), flat(center))
-    with pytest.raises(ValueError):
-        brp.brp(center, states, 4, -0.1, generator=torch.Generator().manual_seed(1))
-
-
-# ----------------------------------------------------------------------------------------------
-# Eq. 8: BTT
-# ----------------------------------------------------------------------------------------------
-
-@pytest.mark.parametrize("target,sigma", [(0.0, 0.1), (0.3, 0.1), (0.05, 0.5), (1.0, 0.02)])
-def test_btt_penalty_is_gaussian_nll(target, sigma):
-    """Eq. 8: penalty = -ln N(d; Delta_target, sigma_BTT), d from eq. 7."""
-    g = torch.Generator().manual_seed(int(target * 100 + sigma * 1000))
-    a = torch.randn(10, 3, dtype=torch.float64, generator=g)
-    c = torch.randn(10, 3, dtype=torch.float64, generator=g)
-    d = torch.tensor(eq7_loop(a, c), dtype=torch.float64)
-    expected = -torch.distributions.Normal(torch.tensor(target, dtype=torch.float64), sigma).log_prob(d)
-    torch.testing.assert_close(btt.btt_penalty(a, c, target, sigma).double(), expected, rtol=1e-12, atol=1e-12)
-
-    q = torch.randn(10, 1, dtype=torch.float64, generator=g)
-    alpha = 0.7
-    torch.testing.assert_close(btt.btt_actor_loss(q, a, c, target, sigma, alpha).double(),
-                               -q.mean() + alpha * expected, rtol=1e-12, atol=1e-12)
-
-
-def test_btt_center_actions_get_no_gradient():
-    """Eq. 8: the center is fixed during BTT, so only the offspring's actions receive a gradient."""
-    g = torch.Generator().manual_seed(0)
-    a = torch.randn(8, 2, generator=g, requires_grad=True)
-    c = torch.randn(8, 2, generator=g, requires_grad=True)
-    btt.btt_actor_loss(torch.randn(8, 1, generator=g), a, c, 0.2, 0.1, 1.0).backward()
-    assert c.grad is None
-    assert a.grad is not None and torch.isfinite(a.grad).all() and a.grad.abs().sum() > 0
-
-
-@pytest.mark.parametrize("factor", [0.4, 1.8])
-def test_btt_penalty_minimiser_reaches_target(factor):
-    """Eq. 8: minimising the potential well alone drives d(pi_theta, pi_i) to Delta_target."""
-    torch.manual_seed(1)
-    actor = nn.Sequential(nn.Linear(4, 16), nn.Tanh(), nn.Linear(16, 2))
-    g = torch.Generator().manual_seed(2)
-    states = torch.randn(64, 4, generator=g)
-    center = copy.deepcopy(actor)  # same architecture, so any divergence down to 0 is reachable
-    with torch.no_grad():
-        for p in center.parameters():
-            p.add_(0.3 * torch.randn(p.shape, generator=g))
-        center_actions = center(states)
-        start = eq7_loop(actor(states), center_actions)
-    target = factor * start  # one target below, one above the starting divergence
-    opt = torch.optim.Adam(actor.parameters(), lr=3e-3)
-    for step in range(600):
-        lr = 3e-3 if step < 400 else 3e-4
-        for group in opt.param_groups:
-            group["lr"] = lr
-        loss = btt.btt_penalty(actor(states), center_actions, target, 0.1)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    with torch.no_grad():
-        d = eq7_loop(actor(states), center_actions)
-    assert abs(d - target) <= 0.02 * target + 1e-3, (start, target, d)
-
-
-# ----------------------------------------------------------------------------------------------
-# Selection: rank weights, linear recombination, eq. 9 distillation
-# ----------------------------------------------------------------------------------------------
-
-@pytest.mark.parametrize("n", [1, 2, 3, 5, 10])
-def test_rank_weights(n):
-    """Rank weights (the authors' code): w_i = ln((n+1)/i) / sum_j ln((n+1)/j), decreasing in rank, summing to 1."""
-    w = recombine.rank_weights(n)
-    assert w.tolist() == pytest.approx(hand_rank_weights(n), rel=1e-12, abs=1e-15)
-    assert float(w.sum()) == pytest.approx(1.0, abs=1e-12)
-    assert all(x > y for x, y in zip(w.tolist(), w.tolist()[1:]))
-
-
-def make_population(n, seed, hidden=(8,)):
-    torch.manual_seed(seed)
-    return [td3.Actor(4, 2, np.array([-1.0, 0.0]), np.array([1.0, 2.0]), hidden) for _ in range(n)]
-
-
-@pytest.mark.parametrize("n,seed", [(2, 0), (5, 1), (7, 2)])
-def test_recombine_weighted_sum_by_rank(n, seed):
-    """Linear recombination (section 4.1): new center = sum_i w_i theta_i, theta_i ranked by return (best first), any input order."""
-    actors = make_population(n, seed)
-    g = torch.Generator().manual_seed(seed)
-    returns = (torch.randn(n, generator=g, dtype=torch.float64) * 100).tolist()
-    snaps = [snapshot(a) for a in actors]
-
-    ranked = sorted(range(n), key=lambda i: returns[i], reverse=True)
-    w = hand_rank_weights(n)
-    expected = sum(w[r] * flat(actors[i]).double() for r, i in enumerate(ranked))
-
-    center = recombine.recombine(actors, returns)
-    torch.testing.assert_close(flat(center).double(), expected, rtol=1e-6, atol=1e-7)
-    assert torch.equal(center.scale, actors[0].scale) and torch.equal(center.offset, actors[0].offset)
-    for a, s in zip(actors, snaps):
-        assert_unchanged(a, s)
-
-    perm = torch.randperm(n, generator=g).tolist()
-    center_perm = recombine.recombine([actors[i] for i in perm], [returns[i] for i in perm])
-    assert torch.equal(flat(center_perm), flat(center))
-    for a, s in zip(actors, snaps):
-        assert_unchanged(a, s)
-
-
-def eq9_loss(student, actors, returns, states):
-    """Eq. 9 by hand (mean over states): sum_i w_i ||pi(s) - pi_i(s)||^2 with rank weights."""
-    n = len(actors)
-    ranked = sorted(range(n), key=lambda i: returns[i], reverse=True)
-    w = hand_rank_weights(n)
-    with torch.no_grad():
-        a = student(states).double()
-        teachers = [actors[i](states).double() for i in ranked]
-    loss = sum(wr * (a - t).pow(2).sum(-1).mean() for wr, t in zip(w, teachers))
-    mean_teacher = sum(wr * t for wr, t in zip(w, teachers))
-    return float(loss), float((a - mean_teacher).pow(2).sum(-1).mean())
-
-
-def test_distill_moves_center_toward_weighted_mean_teacher():
-    """Eq. 9: distillation lowers sum_i w_i ||pi(s) - pi_i(s)||^2, i.e. moves pi(s) to sum_i w_i pi_i(s)."""
-    actors = make_population(4, 50, hidden=(16, 16))
-    center = make_population(1, 51, hidden=(16, 16))[0]
-    returns = [3.0, -1.0, 7.0, 0.5]
-    g = torch.Generator().manual_seed(0)
-    states = torch.randn(256, 4, generator=g)
-    before_center, snaps = snapshot(center), [snapshot(a) for a in actors]
-    loss0, gap0 = eq9_loss(center, actors, returns, states)
-    student = recombine.distill(center, actors, returns, states, n_steps=300, lr=1e-2,
-                                batch_size=64, generator=g)
-    loss1, gap1 = eq9_loss(student, actors, returns, states)
-    # eq. 9 = ||pi - weighted mean||^2 + a constant: the reducible gap must shrink a lot
-    assert loss0 - loss1 == pytest.approx(gap0 - gap1, rel=1e-6, abs=1e-9)
-    assert gap1 < 0.2 * gap0, (gap0, gap1)
-    assert loss1 < loss0
-    assert_unchanged(center, before_center)
-    for a, s in zip(actors, snaps):
-        assert_unchanged(a, s)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -859,6 +507,360 @@ def test_replay_buffer_ring_overwrite(mode):
 
 
 # ----------------------------------------------------------------------------------------------
+# Eq. 5: sensitivity
+# ----------------------------------------------------------------------------------------------
+
+MLP_CASES = [(seed, depth, act, final_tanh)
+             for seed, (depth, act, final_tanh) in enumerate(
+                 [(1, nn.ReLU, False), (2, nn.ReLU, False), (3, nn.ReLU, True),
+                  (1, nn.Tanh, True), (2, nn.Tanh, False), (3, nn.Tanh, True)])]
+
+
+@pytest.mark.parametrize("seed,depth,act,final_tanh", MLP_CASES)
+def test_sensitivity_matches_brute_force_on_random_mlps(seed, depth, act, final_tanh):
+    """Eq. 5: sens = sqrt(sum_k (sum_i |d pi(s_i)_k / d theta|)^2), flat in parameters_to_vector order."""
+    actor = random_mlp(seed, depth, act, final_tanh, no_bias_layer=(seed % 2 == 1))
+    states = torch.randn(7, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(100 + seed))
+    got = brp.sensitivity(actor, states)
+    expected = brute_force_sensitivity(actor, states)
+    assert got.shape == expected.shape == (sum(p.numel() for p in actor.parameters()),)
+    torch.testing.assert_close(got.double(), expected, rtol=1e-10, atol=1e-12)
+
+
+class _OutOfOrder(nn.Module):
+    """Layers registered in another order than the forward pass applies them."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(5)
+        self.second, self.first = nn.Linear(4, 3), nn.Linear(5, 4)
+
+    def forward(self, x):
+        return self.second(torch.tanh(self.first(x)))
+
+
+def _td3_actor():
+    torch.manual_seed(3)
+    return td3.Actor(4, 3, np.array([-2.0, 0.0, -0.5]), np.array([1.0, 3.0, 0.5]), (6, 5))
+
+
+@pytest.mark.parametrize("make, in_dim", [(_td3_actor, 4), (_OutOfOrder, 5)], ids=["td3_actor", "out_of_order"])
+def test_sensitivity_matches_brute_force_on_other_modules(make, in_dim):
+    """Eq. 5 on td3.Actor (tanh output scaled and offset by buffers) and on a module whose
+    nn.Linear layers are registered out of forward order."""
+    actor = make().double()
+    states = torch.randn(6, in_dim, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    torch.testing.assert_close(brp.sensitivity(actor, states).double(),
+                               brute_force_sensitivity(actor, states), rtol=1e-10, atol=1e-12)
+
+
+class _ExtraParam(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.lin = nn.Linear(3, 2)
+        self.gain = nn.Parameter(torch.ones(2))
+
+    def forward(self, x):
+        return self.lin(x) * self.gain
+
+
+@pytest.mark.parametrize("make", [
+    lambda: nn.Sequential(nn.Linear(3, 4), nn.LayerNorm(4), nn.Linear(4, 2)),
+    _ExtraParam,
+], ids=["layernorm", "raw_parameter"])
+def test_sensitivity_rejects_non_linear_parameters(make):
+    """Eq. 5 via linear-layer hooks is only exact for MLPs of nn.Linear: others must raise ValueError."""
+    with pytest.raises(ValueError):
+        brp.sensitivity(make(), torch.randn(4, 3))
+
+
+# ----------------------------------------------------------------------------------------------
+# Eq. 7: divergence
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("shape", [(1, 1), (5, 3), (16, 6)])
+def test_divergence_matches_hand_loop(shape):
+    """Eq. 7: d = sqrt(1/N sum_k E_s[(a - b)^2]), checked with an explicit loop."""
+    g = torch.Generator().manual_seed(sum(shape))
+    a = torch.randn(shape, dtype=torch.float64, generator=g)
+    b = torch.randn(shape, dtype=torch.float64, generator=g)
+    assert brp.divergence(a, b).item() == pytest.approx(eq7_loop(a, b), rel=1e-12)
+
+
+def test_divergence_gradient():
+    """Eq. 7 is differentiable: gradcheck against finite differences, and finite at a == b."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(6, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    b = torch.randn(6, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    assert torch.autograd.gradcheck(brp.divergence, (a, b))
+    same = a.detach().clone().requires_grad_(True)
+    brp.divergence(same, a.detach()).backward()
+    assert torch.isfinite(same.grad).all()
+
+
+# ----------------------------------------------------------------------------------------------
+# Algorithm 1 / eq. 6: perturb and brp
+# ----------------------------------------------------------------------------------------------
+
+PERTURB_ACTORS = {
+    "relu1": lambda: random_mlp(11, 1, nn.ReLU, False, dtype=torch.float32),
+    "relu2": lambda: random_mlp(12, 2, nn.ReLU, False, dtype=torch.float32),
+    "relu3_tanh": lambda: random_mlp(13, 3, nn.ReLU, True, dtype=torch.float32),
+    "tanh2": lambda: random_mlp(14, 2, nn.Tanh, False, dtype=torch.float32),
+    "tanh3_tanh": lambda: random_mlp(15, 3, nn.Tanh, True, dtype=torch.float32),
+    "td3_actor_a": lambda: td3_actor(16),
+    "td3_actor_b": lambda: td3_actor(17),
+}
+
+
+@pytest.mark.parametrize("eps_index,eps", enumerate([5e-3, 1e-4, 1e-5]))
+@pytest.mark.parametrize("actor_index,name", enumerate(PERTURB_ACTORS))
+def test_perturb_reaches_target_divergence(actor_index, name, eps_index, eps):
+    """Algorithm 1 lines 4-13: the offspring's eq. 7 divergence is within eps of the target."""
+    actor = PERTURB_ACTORS[name]()
+    in_dim = actor[0].in_features if isinstance(actor, nn.Sequential) else 17
+    g = torch.Generator().manual_seed(10 * actor_index + eps_index)
+    states = torch.randn(128, in_dim, generator=g)
+    before = snapshot(actor)
+    targets = (1.0 - torch.rand(3, generator=g, dtype=torch.float64)).tolist()  # in (0, 1]
+    for target in targets:
+        child = brp.perturb(actor, states, target, eps=eps, generator=g)
+        assert child is not actor
+        assert torch.isfinite(flat(child)).all()
+        d = eq7_numpy(actor, child, states)
+        # tiny slack for float32 rounding of the network outputs' mean of squares
+        assert abs(d - target) <= eps + 1e-6 * target, (target, d)
+        assert_unchanged(actor, before)
+
+
+def test_perturb_direction_is_r_z_over_sens_and_keeps_insensitive_parameters():
+    """Eq. 6: child = theta + r z / Sens, z ~ N(0, I); parameters with sens = 0 (dead ReLU) stay put."""
+    torch.manual_seed(5)
+    actor = nn.Sequential(nn.Linear(4, 6), nn.ReLU(), nn.Linear(6, 6), nn.ReLU(), nn.Linear(6, 2)).double()
+    with torch.no_grad():
+        actor[0].bias[2] = -1e3  # hidden unit 2 is dead on every state
+    states = torch.randn(64, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+    sens = brute_force_sensitivity(actor, states)
+    # Indices of the dead unit's incoming weights, its bias, and its outgoing weights.
+    n_w1, n_b1 = actor[0].weight.numel(), actor[0].bias.numel()
+    w1_idx = torch.arange(2 * 4, 3 * 4)
+    b1_idx = torch.tensor([n_w1 + 2])
+    w2_idx = n_w1 + n_b1 + torch.arange(6) * 6 + 2
+    dead = torch.cat([w1_idx, b1_idx, w2_idx])
+    assert (sens[dead] == 0).all()
+
+    g = torch.Generator().manual_seed(7)
+    z = torch.randn(sens.shape, generator=torch.Generator().set_state(g.get_state()), dtype=torch.float64)
+    theta = flat(actor)
+    child = brp.perturb(actor, states, 0.3, eps=1e-4, generator=g)
+    delta = flat(child) - theta
+    assert torch.isfinite(delta).all()
+    assert (delta[dead] == 0).all()
+    live = sens > 0
+    assert live.sum() > len(dead)
+    scaled = delta[live] * sens[live] / z[live]  # r, the same for every live parameter
+    r = scaled.mean()
+    assert r > 0
+    torch.testing.assert_close(scaled, torch.full_like(scaled, r.item()), rtol=1e-8, atol=0)
+    assert abs(eq7_numpy(actor, child, states) - 0.3) <= 1e-4
+
+
+def test_perturb_target_zero_is_exact_copy():
+    """Algorithm 1 with Delta_i = 0: the offspring has exactly the center's parameters."""
+    actor = td3_actor(20, hidden=(16, 16))
+    states = torch.randn(32, 17, generator=torch.Generator().manual_seed(0))
+    child = brp.perturb(actor, states, 0.0, generator=torch.Generator().manual_seed(1))
+    assert child is not actor
+    assert torch.equal(flat(child), flat(actor))
+    with torch.no_grad():
+        next(child.parameters()).add_(1.0)
+    assert not torch.equal(flat(child), flat(actor))  # a copy, not shared storage
+
+
+def check_stratified(targets, n, max_delta, floor=0.01):
+    """Sorted targets fall one per bin [j, j+1] * max_delta / n, after the authors' clip at 0.01
+    (applied only when max_delta exceeds it)."""
+    f = floor if max_delta > floor else 0.0
+    assert len(targets) == n
+    for j, t in enumerate(sorted(targets)):
+        assert 0.0 <= t <= max_delta
+        lo, hi = max(j * max_delta / n, f), max((j + 1) * max_delta / n, f)
+        assert lo - 1e-12 <= t <= hi + 1e-12, (j, t, lo, hi)
+
+
+@pytest.mark.parametrize("n,max_delta,seed", [(5, 0.1, 0), (5, 0.1, 1), (4, 0.5, 2), (5, 0.02, 3), (3, 1.0, 4)])
+def test_brp_offspring_and_stratified_targets(n, max_delta, seed):
+    """Algorithm 1: n offspring, targets stratified-uniform on [0, Delta_max], each reached within eps."""
+    center = td3_actor(30 + seed, hidden=(32, 32))
+    g = torch.Generator().manual_seed(seed)
+    states = torch.randn(64, 17, generator=g)
+    before = snapshot(center)
+    eps = 1e-3
+    offspring, targets = brp.brp(center, states, n, max_delta, eps=eps, generator=g)
+    assert len(offspring) == len(targets) == n
+    check_stratified(targets, n, max_delta)
+    for child, t in zip(offspring, targets):
+        assert abs(eq7_numpy(center, child, states) - t) <= eps + 1e-6
+    assert_unchanged(center, before)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_stratified_targets_one_per_bin(seed):
+    """Algorithm 1 line 4 (authors' stratified variant): sorted targets fall one per equal bin."""
+    g = torch.Generator().manual_seed(seed)
+    n = int(torch.randint(1, 9, (1,), generator=g))
+    max_delta = float(torch.rand(1, generator=g)) * 2
+    check_stratified(brp.stratified_targets(n, max_delta, g), n, max_delta)
+
+
+def test_brp_max_delta_zero_gives_copies_and_negative_raises():
+    """Algorithm 1 with Delta_max = 0 (no BRP, fig. 3a): offspring are exact copies; Delta_max < 0 is an error."""
+    center = td3_actor(40, hidden=(16, 16))
+    states = torch.randn(32, 17, generator=torch.Generator().manual_seed(0))
+    offspring, targets = brp.brp(center, states, 4, 0.0, generator=torch.Generator().manual_seed(1))
+    assert targets == [0.0] * 4
+    for child in offspring:
+        assert child is not center and torch.equal(flat(child), flat(center))
+    with pytest.raises(ValueError):
+        brp.brp(center, states, 4, -0.1, generator=torch.Generator().manual_seed(1))
+
+
+# ----------------------------------------------------------------------------------------------
+# Eq. 8: BTT
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("target,sigma", [(0.0, 0.1), (0.3, 0.1), (0.05, 0.5), (1.0, 0.02)])
+def test_btt_penalty_is_gaussian_nll(target, sigma):
+    """Eq. 8: penalty = -ln N(d; Delta_target, sigma_BTT), d from eq. 7."""
+    g = torch.Generator().manual_seed(int(target * 100 + sigma * 1000))
+    a = torch.randn(10, 3, dtype=torch.float64, generator=g)
+    c = torch.randn(10, 3, dtype=torch.float64, generator=g)
+    d = torch.tensor(eq7_loop(a, c), dtype=torch.float64)
+    expected = -torch.distributions.Normal(torch.tensor(target, dtype=torch.float64), sigma).log_prob(d)
+    torch.testing.assert_close(btt.btt_penalty(a, c, target, sigma).double(), expected, rtol=1e-12, atol=1e-12)
+
+    q = torch.randn(10, 1, dtype=torch.float64, generator=g)
+    alpha = 0.7
+    torch.testing.assert_close(btt.btt_actor_loss(q, a, c, target, sigma, alpha).double(),
+                               -q.mean() + alpha * expected, rtol=1e-12, atol=1e-12)
+
+
+def test_btt_center_actions_get_no_gradient():
+    """Eq. 8: the center is fixed during BTT, so only the offspring's actions receive a gradient."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(8, 2, generator=g, requires_grad=True)
+    c = torch.randn(8, 2, generator=g, requires_grad=True)
+    btt.btt_actor_loss(torch.randn(8, 1, generator=g), a, c, 0.2, 0.1, 1.0).backward()
+    assert c.grad is None
+    assert a.grad is not None and torch.isfinite(a.grad).all() and a.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("factor", [0.4, 1.8])
+def test_btt_penalty_minimiser_reaches_target(factor):
+    """Eq. 8: minimising the potential well alone drives d(pi_theta, pi_i) to Delta_target."""
+    torch.manual_seed(1)
+    actor = nn.Sequential(nn.Linear(4, 16), nn.Tanh(), nn.Linear(16, 2))
+    g = torch.Generator().manual_seed(2)
+    states = torch.randn(64, 4, generator=g)
+    center = copy.deepcopy(actor)  # same architecture, so any divergence down to 0 is reachable
+    with torch.no_grad():
+        for p in center.parameters():
+            p.add_(0.3 * torch.randn(p.shape, generator=g))
+        center_actions = center(states)
+        start = eq7_loop(actor(states), center_actions)
+    target = factor * start  # one target below, one above the starting divergence
+    opt = torch.optim.Adam(actor.parameters(), lr=3e-3)
+    for step in range(600):
+        lr = 3e-3 if step < 400 else 3e-4
+        for group in opt.param_groups:
+            group["lr"] = lr
+        loss = btt.btt_penalty(actor(states), center_actions, target, 0.1)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        d = eq7_loop(actor(states), center_actions)
+    assert abs(d - target) <= 0.02 * target + 1e-3, (start, target, d)
+
+
+# ----------------------------------------------------------------------------------------------
+# Selection: rank weights, linear recombination, eq. 9 distillation
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 10])
+def test_rank_weights(n):
+    """Rank weights (the authors' code): w_i = ln((n+1)/i) / sum_j ln((n+1)/j), decreasing in rank, summing to 1."""
+    w = recombine.rank_weights(n)
+    assert w.tolist() == pytest.approx(hand_rank_weights(n), rel=1e-12, abs=1e-15)
+    assert float(w.sum()) == pytest.approx(1.0, abs=1e-12)
+    assert all(x > y for x, y in zip(w.tolist(), w.tolist()[1:]))
+
+
+def make_population(n, seed, hidden=(8,)):
+    torch.manual_seed(seed)
+    return [td3.Actor(4, 2, np.array([-1.0, 0.0]), np.array([1.0, 2.0]), hidden) for _ in range(n)]
+
+
+@pytest.mark.parametrize("n,seed", [(2, 0), (5, 1), (7, 2)])
+def test_recombine_weighted_sum_by_rank(n, seed):
+    """Linear recombination (section 4.1): new center = sum_i w_i theta_i, theta_i ranked by return (best first), any input order."""
+    actors = make_population(n, seed)
+    g = torch.Generator().manual_seed(seed)
+    returns = (torch.randn(n, generator=g, dtype=torch.float64) * 100).tolist()
+    snaps = [snapshot(a) for a in actors]
+
+    ranked = sorted(range(n), key=lambda i: returns[i], reverse=True)
+    w = hand_rank_weights(n)
+    expected = sum(w[r] * flat(actors[i]).double() for r, i in enumerate(ranked))
+
+    center = recombine.recombine(actors, returns)
+    torch.testing.assert_close(flat(center).double(), expected, rtol=1e-6, atol=1e-7)
+    assert torch.equal(center.scale, actors[0].scale) and torch.equal(center.offset, actors[0].offset)
+    for a, s in zip(actors, snaps):
+        assert_unchanged(a, s)
+
+    perm = torch.randperm(n, generator=g).tolist()
+    center_perm = recombine.recombine([actors[i] for i in perm], [returns[i] for i in perm])
+    assert torch.equal(flat(center_perm), flat(center))
+    for a, s in zip(actors, snaps):
+        assert_unchanged(a, s)
+
+
+def eq9_loss(student, actors, returns, states):
+    """Eq. 9 by hand (mean over states): sum_i w_i ||pi(s) - pi_i(s)||^2 with rank weights."""
+    n = len(actors)
+    ranked = sorted(range(n), key=lambda i: returns[i], reverse=True)
+    w = hand_rank_weights(n)
+    with torch.no_grad():
+        a = student(states).double()
+        teachers = [actors[i](states).double() for i in ranked]
+    loss = sum(wr * (a - t).pow(2).sum(-1).mean() for wr, t in zip(w, teachers))
+    mean_teacher = sum(wr * t for wr, t in zip(w, teachers))
+    return float(loss), float((a - mean_teacher).pow(2).sum(-1).mean())
+
+
+def test_distill_moves_center_toward_weighted_mean_teacher():
+    """Eq. 9: distillation lowers sum_i w_i ||pi(s) - pi_i(s)||^2, i.e. moves pi(s) to sum_i w_i pi_i(s)."""
+    actors = make_population(4, 50, hidden=(16, 16))
+    center = make_population(1, 51, hidden=(16, 16))[0]
+    returns = [3.0, -1.0, 7.0, 0.5]
+    g = torch.Generator().manual_seed(0)
+    states = torch.randn(256, 4, generator=g)
+    before_center, snaps = snapshot(center), [snapshot(a) for a in actors]
+    loss0, gap0 = eq9_loss(center, actors, returns, states)
+    student = recombine.distill(center, actors, returns, states, n_steps=300, lr=1e-2,
+                                batch_size=64, generator=g)
+    loss1, gap1 = eq9_loss(student, actors, returns, states)
+    # eq. 9 = ||pi - weighted mean||^2 + a constant: the reducible gap must shrink a lot
+    assert loss0 - loss1 == pytest.approx(gap0 - gap1, rel=1e-6, abs=1e-9)
+    assert gap1 < 0.2 * gap0, (gap0, gap1)
+    assert loss1 < loss0
+    assert_unchanged(center, before_center)
+    for a, s in zip(actors, snaps):
+        assert_unchanged(a, s)
+
+
+# ----------------------------------------------------------------------------------------------
 # Delayed reward environment (section 5.2)
 # ----------------------------------------------------------------------------------------------
 
@@ -1018,6 +1020,23 @@ def test_delayed_reward_reset_discards_held_reward():
         delayed_env.DelayedReward(CountEnv(), 0)
 
 
+@pytest.mark.parametrize("files", [["brp.py"], ["btt.py", "brp.py"], ["recombine.py"], ["td3.py"], ["delayed_env.py"]],
+                         ids=lambda files: files[0])
+def test_each_component_copies_out_alone(files, tmp_path):
+    """brp.py, recombine.py, td3.py and delayed_env.py import alone from an empty folder, with only
+    torch, numpy and gymnasium installed; btt.py needs brp.py beside it, and nothing else of ours."""
+    import shutil
+    for name in files:
+        shutil.copy(os.path.join(HERE, name), tmp_path)
+    ours = [f[:-3] for f in os.listdir(HERE) if f.endswith(".py")]
+    code = (f"import sys, {files[0][:-3]} as m; assert m.__file__.startswith({str(tmp_path)!r}); "
+            f"print(sorted(set(sys.modules) & set({ours!r})))")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip() == str(sorted(f[:-3] for f in files))
+
+
 # ==================================================================================================
 # End to end
 # ==================================================================================================
@@ -1029,7 +1048,7 @@ TINY = ["--env", "HalfCheetah-v4", "--n-offspring", "2", "--hidden", "16,16", "-
         "--max-episode-steps", "200", "--brp-states", "64", "--threads", "1"]
 
 def tiny_run(tmp_path, *extra):
-    return bel.run(bel.parse_args(TINY + ["--out", str(tmp_path), *extra]))
+    return bel.train(bel.parse_args(TINY + ["--out", str(tmp_path), *extra]))
 
 
 def read_eval(run_dir):
@@ -1075,11 +1094,11 @@ def test_run_writes_its_files(first_run):
 
 def test_progress_lines_while_an_iteration_trains(tmp_path, capsys, monkeypatch):
     """While an iteration trains: lines of updates done of the iteration's total, env steps, rate
-    and ETA, at most every bel.PROGRESS_SECONDS (here 0: after every update); none by default in
+    and ETA, at most every plumbing.PROGRESS_SECONDS (here 0: after every update); none by default in
     a run shorter than that."""
     tiny_run(tmp_path / "default", "--total-steps", "800")
     assert "updates of this iteration" not in capsys.readouterr().out
-    monkeypatch.setattr(bel, "PROGRESS_SECONDS", 0.0)
+    monkeypatch.setattr(plumbing, "PROGRESS_SECONDS", 0.0)
     tiny_run(tmp_path / "every", "--total-steps", "800")  # warm-up 400 steps, one iteration of 2 x 200 updates
     lines = [line for line in capsys.readouterr().out.splitlines() if "updates of this iteration" in line]
     done = [int(re.search(r"gen 0: (\d+)/400 updates", line).group(1)) for line in lines]
@@ -1090,13 +1109,13 @@ def test_progress_lines_while_an_iteration_trains(tmp_path, capsys, monkeypatch)
 def test_exploration_noise_is_in_action_units():
     """BEL's exploration noise: action + N(0, 0.1^2) in action units (the authors'), clipped to the
     bounds, on Pendulum (bounds +-2); not 0.1 times the half range."""
-    env = bel.make_env("Pendulum-v1", 30)
+    env = plumbing.make_env("Pendulum-v1", 30)
     env.reset(seed=0)
     actor = td3_actor(2, 3, 1, (8,), low=-2.0, high=2.0)
     gen = torch.Generator().manual_seed(3)
     g = torch.Generator().set_state(gen.get_state())
     z = torch.stack([torch.randn(1, generator=g) for _ in range(30)])  # one draw per step, as in a roll-out
-    _, length, rows = bel.rollout(env, actor, 0.1, gen)
+    _, length, rows = plumbing.rollout(env, actor, 0.1, gen)
     obs, action = rows[:, :3], rows[:, 3:4]
     with torch.no_grad():
         expected = torch.clamp(actor(obs) + 0.1 * z, -2.0, 2.0)
@@ -1105,18 +1124,18 @@ def test_exploration_noise_is_in_action_units():
     assert (action - actor(obs).detach()).abs().max() < 0.6  # 0.1 z, not 0.2 z
 
 
-@pytest.mark.parametrize("script", ["bel", "td3"])
+@pytest.mark.parametrize("script", ["bel", "td3_baseline"])
 def test_noise_conventions_on_bounds_not_one(script, tmp_path):
     """BEL's noise is the authors' (absolute), the TD3 baseline's Fujimoto's (times max_action, here
     2): config.json records both in action units, and --help says which."""
     common = ["--env", "Pendulum-v1", "--hidden", "8,8", "--batch-size", "8", "--eval-episodes", "1",
               "--max-episode-steps", "50", "--threads", "1", "--out", str(tmp_path)]
     if script == "bel":
-        run_dir = bel.run(bel.parse_args(common + ["--n-offspring", "2", "--warmup-steps", "100", "--total-steps", "200",
+        run_dir = bel.train(bel.parse_args(common + ["--n-offspring", "2", "--warmup-steps", "100", "--total-steps", "200",
                                                    "--eval-every", "100"]))
         expected = {"exploration": [0.1], "policy": [0.2], "clip": [0.5]}
     else:
-        run_dir = td3.main(common + ["--start-steps", "50", "--total-steps", "100", "--eval-every", "100"])
+        run_dir = td3_baseline.main(common + ["--start-steps", "50", "--total-steps", "100", "--eval-every", "100"])
         expected = {"exploration": [0.2], "policy": [0.4], "clip": [1.0]}
     with open(os.path.join(run_dir, "config.json")) as f:
         got = json.load(f)["noise_in_action_units"]
@@ -1128,7 +1147,7 @@ def test_noise_conventions_on_bounds_not_one(script, tmp_path):
 
 def test_td3_evaluates_every_5000_steps_by_default():
     """td3.py's default evaluation interval is Fujimoto's eval_freq, 5e3."""
-    help_text = subprocess.run([sys.executable, "td3.py", "--help"], cwd=HERE, capture_output=True, text=True,
+    help_text = subprocess.run([sys.executable, "td3_baseline.py", "--help"], cwd=HERE, capture_output=True, text=True,
                                timeout=120).stdout
     assert re.search(r"--eval-every EVAL_EVERY.*?\(default: (\d+)\)", help_text, re.S).group(1) == "5000"
 
@@ -1143,14 +1162,14 @@ def test_same_seed_same_run(first_run, tmp_path):
 
 @pytest.mark.parametrize("setup, flushed", [
     ("torch.set_num_threads(2)", False),
-    ("bel.set_threads(2)", True),
+    ("plumbing.set_threads(2)", True),
     # a flush after torch's threads exist reaches the calling thread only: this test sees every thread
-    ("torch.set_num_threads(2); torch.ones(1 << 20).mul_(2); bel.set_threads(2)", False),
+    ("torch.set_num_threads(2); torch.ones(1 << 20).mul_(2); plumbing.set_threads(2)", False),
 ])
 def test_set_threads_flushes_subnormals_on_every_thread(setup, flushed):
-    """bel.set_threads flushes subnormal floats to zero on all of torch's threads. The input is the
+    """plumbing.set_threads flushes subnormal floats to zero on all of torch's threads. The input is the
     smallest subnormal (bit pattern 1), made without float arithmetic; IEEE gives x * 1 = x."""
-    code = (f"import torch, bel; {setup}; x = torch.ones(1 << 20, dtype=torch.int32).view(torch.float32); "
+    code = (f"import torch, bel, plumbing; {setup}; x = torch.ones(1 << 20, dtype=torch.int32).view(torch.float32); "
             "print(int((x * 1.0).count_nonzero()))")
     proc = subprocess.run([sys.executable, "-c", code], cwd=HERE, capture_output=True, text=True, timeout=120)
     nonzero = int(proc.stdout)
@@ -1177,7 +1196,7 @@ def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     assert not os.listdir(tmp_path)
 
 
-@pytest.mark.parametrize("script", ["bel.py", "td3.py"])
+@pytest.mark.parametrize("script", ["bel.py", "td3_baseline.py"])
 def test_out_that_cannot_be_created_is_one_line_and_exit_2(script, tmp_path):
     """An --out through a file: one line naming it, exit code 2, before anything runs."""
     blocker = tmp_path / "a_file"
@@ -1195,7 +1214,7 @@ def test_out_without_permission_is_one_line_and_exit_2(code, tmp_path, capsys, m
     def refuse(path, *a, **k):
         raise OSError(code, os.strerror(code), path)
 
-    monkeypatch.setattr(bel.os, "makedirs", refuse)
+    monkeypatch.setattr(plumbing.os, "makedirs", refuse)
     with pytest.raises(SystemExit) as exit_info:
         bel.main(TINY + ["--out", str(tmp_path)])
     err = capsys.readouterr().err.strip().splitlines()
@@ -1232,7 +1251,7 @@ def test_full_disk_is_one_line_exit_1_and_resume_finishes_the_run(name, first_ru
     assert exit_info.value.code == 1 and len(err) == 1, err
     assert f"cannot write {os.path.join(run_dir, name)}" in err[0] and "MiB free there" in err[0]
     assert not [f for f in os.listdir(run_dir) if f.endswith(".tmp")]
-    assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["loop"]["env_steps"] == 400
+    assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["counters"]["env_steps"] == 400
     monkeypatch.undo()
     bel.main(["--resume", run_dir])
     for log in ("eval.csv", "population.csv"):
@@ -1260,7 +1279,7 @@ def test_the_smoke_command_prints_no_library_warnings(tmp_path):
     proc = subprocess.run([sys.executable, "bel.py", *smoke], cwd=HERE, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
     assert all(line.startswith(("bel on", "steps ", "done in")) for line in proc.stdout.splitlines())
-    others = ("import warnings, mujoco, numpy as np, bel; bel.quiet_known_warnings(); "
+    others = ("import warnings, mujoco, numpy as np, plumbing; plumbing.quiet_known_warnings(); "
               "warnings.warn('another', DeprecationWarning); "
               "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><joint type=\"slide\"/>"
               "<geom size=\"0.1\"/></body></worldbody></mujoco>'); d = mujoco.MjData(m); d.qvel[0] = np.nan; "
@@ -1292,7 +1311,7 @@ def test_ctrl_c_stops_at_the_next_iteration_with_a_checkpoint(tmp_path):
     run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
     assert f"python bel.py --resume {run_dir}" in out
     ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
-    assert ckpt["loop"]["env_steps"] > 800  # written at the stop, after the iteration that had begun
+    assert ckpt["counters"]["env_steps"] > 800  # written at the stop, after the iteration that had begun
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1339,7 +1358,7 @@ def test_resume_after_kill_equals_the_run_in_one_go(tmp_path):
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
     """A save that dies half-way leaves the previous complete checkpoint in place."""
     path = str(tmp_path / "checkpoint.pt")
-    bel.save_atomic({"step": 1, "x": torch.arange(5)}, path)
+    plumbing.save_atomic({"step": 1, "x": torch.arange(5)}, path)
 
     def dies_half_way(obj, f):
         with open(f, "wb") as out:
@@ -1348,7 +1367,7 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
 
     monkeypatch.setattr(torch, "save", dies_half_way)
     with pytest.raises(KeyboardInterrupt):
-        bel.save_atomic({"step": 2}, path)
+        plumbing.save_atomic({"step": 2}, path)
     monkeypatch.undo()
     loaded = torch.load(path, weights_only=False)
     assert loaded["step"] == 1 and torch.equal(loaded["x"], torch.arange(5))
@@ -1406,7 +1425,7 @@ def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
     assert re.search(r"generation 0, offspring \d: .*not finite", err[0])
     run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
     ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
-    assert ckpt["loop"]["env_steps"] == 400
+    assert ckpt["counters"]["env_steps"] == 400
     assert all(torch.isfinite(v).all() for v in ckpt["learner"]["critic"].values())
 
 
@@ -1425,14 +1444,13 @@ def test_population_csv_records_brp_and_btt(first_run):
 
 
 def test_td3_baseline_end_to_end(tmp_path):
-    """python td3.py writes the same eval.csv format, one row per --eval-every steps, and a loadable actor."""
-    import td3
-    run_dir = td3.main(["--total-steps", "1500", "--start-steps", "500", "--eval-every", "500", "--eval-episodes", "1",
-                        "--hidden", "16,16", "--batch-size", "16", "--max-episode-steps", "200", "--threads", "1",
-                        "--out", str(tmp_path)])
+    """python td3_baseline.py writes the same eval.csv format, one row per --eval-every steps, and a loadable actor."""
+    run_dir = td3_baseline.main(["--total-steps", "1500", "--start-steps", "500", "--eval-every", "500",
+                                 "--eval-episodes", "1", "--hidden", "16,16", "--batch-size", "16",
+                                 "--max-episode-steps", "200", "--threads", "1", "--out", str(tmp_path)])
     assert "__td3__" in run_dir
     rows = read_eval(run_dir)
-    assert list(rows[0]) == bel.EVAL_HEADER and [int(r["steps"]) for r in rows] == [500, 1000, 1500]
+    assert list(rows[0]) == plumbing.EVAL_HEADER and [int(r["steps"]) for r in rows] == [500, 1000, 1500]
     # policy delay 2: one actor step per two critic steps, updates counted per critic step from step 500
     assert int(rows[-1]["updates"]) == 1000
     actor, cfg = load_center(run_dir)

@@ -1,0 +1,473 @@
+"""Run plumbing shared by bel.py and td3_baseline.py. Nothing in this file is part of the algorithm.
+
+errors     UsageError (one line, exit 2), RunError (one line, exit 1), `cli` that turns them into exits
+arguments  positive_ints, check_args: every range check of both scripts in one place
+process    set_threads (subnormals flushed), quiet_known_warnings, stream_seeds
+envs       make_env (one line for an env we cannot use), random_action, noisy_action, rollout, evaluate
+files      Run: the run folder, config.json, eval.csv, population.csv, center.pt, checkpoint.pt
+           (atomic, refused with one line when it does not fit), resume, a full disk as one line
+console    progress lines with an ETA from the recent rate, Ctrl-C as a safe stop
+"""
+import argparse
+import collections
+import csv
+import json
+import os
+import platform
+import shutil
+import signal
+import sys
+import time
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import delayed_env  # noqa: F401  (registers DelayedHalfCheetah-v4/-v5)
+from td3 import transition_rows
+
+# ------------------------------------------------------------------------------------------------
+# Errors and arguments
+# ------------------------------------------------------------------------------------------------
+
+
+class UsageError(Exception):
+    """Bad input: reported as one line, exit code 2."""
+
+
+class RunError(Exception):
+    """The run cannot go on (a NaN, a full disk): one line, exit code 1."""
+
+
+def cli(script, fn, *args):
+    """Runs fn(*args); bad input, a failed run and a second Ctrl-C end as one line and an exit code."""
+    try:
+        return fn(*args)
+    except UsageError as e:
+        print(f"{script}: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except RunError as e:
+        print(f"{script}: error: {e}", file=sys.stderr)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        print(f"{script}: interrupted; every file written so far is complete (resume from its last checkpoint, "
+              "if one was written, with --resume RUN_DIR)", file=sys.stderr)
+        sys.exit(130)
+
+
+def parser(script, description):
+    """An argparse parser whose errors are UsageErrors (one line, exit 2) and whose --help shows defaults."""
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+
+    def error(message):
+        raise UsageError(f"{message} (see python {script} --help)")
+
+    p.error = error
+    return p
+
+
+def add_noise_args(p, units):
+    """--expl-noise, --policy-noise, --noise-clip, with the defaults that BEL's authors and Fujimoto
+    share (0.1; 0.2 clipped at 0.5), in `units`: BEL's are action units, Fujimoto's times max_action."""
+    p.add_argument("--expl-noise", type=float, default=0.1, help=f"exploration noise std, {units}")
+    p.add_argument("--policy-noise", type=float, default=0.2, help=f"TD3 target-policy noise std, {units}")
+    p.add_argument("--noise-clip", type=float, default=0.5, help=f"its clip, {units}")
+
+
+def positive_ints(text):
+    try:
+        sizes = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        sizes = ()
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"--hidden takes comma-separated layer sizes such as 256,256, got {text!r}")
+    return sizes
+
+
+def check_args(args, at_least_1=(), non_negative=(), positive=(), optional_at_least_1=()):
+    """The range checks: each failure names its option."""
+    flag = lambda name: "--" + name.replace("_", "-")  # noqa: E731
+    for name in at_least_1 + tuple(k for k in optional_at_least_1 if getattr(args, k) is not None):
+        if getattr(args, name) < 1:
+            raise UsageError(f"{flag(name)} must be at least 1, got {getattr(args, name)}")
+    for name in non_negative:
+        if not getattr(args, name) >= 0:
+            raise UsageError(f"{flag(name)} must be >= 0, got {getattr(args, name)}")
+    for name in positive:
+        if not getattr(args, name) > 0:
+            raise UsageError(f"{flag(name)} must be > 0, got {getattr(args, name)}")
+
+
+# ------------------------------------------------------------------------------------------------
+# The process: threads, warnings, seeds
+# ------------------------------------------------------------------------------------------------
+
+
+def set_threads(threads):
+    """This process's torch threads, with subnormal floats flushed to zero. Adam's moments of units
+    that get no gradient decay through the subnormal range, where each CPU operation on them is
+    many times slower: on bench.py's data a TD3 update slowed by 12% over 4k updates without the
+    flush. Only threads started after the flush inherit it, so call this before any parallel op."""
+    torch.set_flush_denormal(True)
+    torch.set_num_threads(threads)
+
+
+def quiet_known_warnings():
+    """Silences exactly two messages that give the user nothing to act on, and nothing else:
+    gymnasium's DeprecationWarning that a -v4 env id is out of date (the -v4 MuJoCo ids are the
+    paper's and our default), and MuJoCo's compiler warning that the 'settotalmass' attribute of
+    those envs' XML is deprecated. Every other MuJoCo warning is printed as MuJoCo prints it."""
+    import mujoco
+
+    warnings.filterwarnings("ignore", message=r".*The environment \S+-v4 is out of date", category=DeprecationWarning)
+
+    def mujoco_warning(message):
+        if not message.startswith("compiler attribute 'settotalmass' is deprecated"):
+            print(f"WARNING: {message}\n", file=sys.stderr, flush=True)
+
+    mujoco.set_mju_user_warning(mujoco_warning)
+
+
+def stream_seeds(seed, n_offspring):
+    """Independent 32-bit seeds from one run seed: 2 per offspring (exploration noise, env resets),
+    then 5 more (network init, minibatches and target noise, warm-up env, evaluation env, and the
+    main stream: warm-up actions, BRP, BTT targets, distillation)."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(2 * n_offspring + 5)]
+
+
+# ------------------------------------------------------------------------------------------------
+# Envs and acting in them
+# ------------------------------------------------------------------------------------------------
+
+
+def make_env(env_id, max_episode_steps=None, **kwargs):
+    """gymnasium.make, with one clear error for an unknown env or an action space we can't use."""
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = max_episode_steps
+    try:
+        env = gym.make(env_id, **kwargs)
+    except gym.error.Error as e:
+        raise UsageError(f"cannot make env {env_id!r}: {e} (try --env HalfCheetah-v4)") from None
+    space = env.action_space
+    if not isinstance(space, gym.spaces.Box):
+        raise UsageError(f"env {env_id!r} has a {type(space).__name__} action space; BEL needs a bounded Box")
+    if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
+        raise UsageError(f"env {env_id!r} has an unbounded Box action space; BEL needs finite action bounds")
+    if env.spec is None or env.spec.max_episode_steps is None:
+        raise UsageError(f"env {env_id!r} has no time limit; give one with --max-episode-steps")
+    return env
+
+
+def env_rng(env):
+    return env.unwrapped.np_random.bit_generator
+
+
+def random_action(space, generator):
+    """Uniform in the action bounds (the warm-up, TD3's random start steps)."""
+    low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
+    return low + (high - low) * torch.rand(low.shape, generator=generator)
+
+
+def noisy_action(action, std, space, generator):
+    """action + N(0, std^2) per dimension (std in action units), clipped to the bounds."""
+    noise = torch.randn(action.shape, generator=generator)
+    return torch.clamp(action + std * noise, torch.as_tensor(space.low), torch.as_tensor(space.high))
+
+
+def rollout(env, actor, noise_std=0.0, generator=None, frames=None):
+    """One episode of `actor` (on the CPU), with exploration noise of std noise_std in action units.
+
+    Returns (episode return, length, transitions as ReplayBuffer rows).
+    """
+    obs, _ = env.reset()
+    steps, episode_return, done = [], 0.0, False
+    while not done:
+        with torch.no_grad():
+            action = actor(torch.as_tensor(obs, dtype=torch.float32))
+        if noise_std > 0:
+            action = noisy_action(action, noise_std, env.action_space, generator)
+        action = action.numpy()
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        if frames is not None:
+            frames.append(env.render())
+        steps.append((obs, action, reward, next_obs, terminated))
+        episode_return += float(reward)
+        obs, done = next_obs, terminated or truncated
+    return episode_return, len(steps), transition_rows(*zip(*steps))
+
+
+def evaluate(env, actor, episodes):
+    returns = [rollout(env, actor)[0] for _ in range(episodes)]
+    return float(np.mean(returns)), float(np.std(returns))
+
+
+# ------------------------------------------------------------------------------------------------
+# Files
+# ------------------------------------------------------------------------------------------------
+
+
+def versions():
+    import mujoco
+    return {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
+            "gymnasium": gym.__version__, "mujoco": mujoco.__version__}
+
+
+def load_config(run_dir):
+    try:
+        with open(os.path.join(run_dir, "config.json")) as f:
+            return json.load(f)
+    except (OSError, ValueError) as e:
+        raise UsageError(f"{run_dir} is not a run folder with a readable config.json ({e})") from None
+
+
+def make_run_dir(out, env_id, algo, seed):
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    for k in range(100):
+        path = os.path.join(out, f"{env_id}__{algo}__seed{seed}__{stamp}" + (f"-{k}" if k else ""))
+        try:
+            os.makedirs(path)
+            return path
+        except FileExistsError:
+            continue
+        except OSError as e:
+            raise UsageError(f"cannot create a run folder in --out {out!r} ({e.strerror}); give another --out") from None
+    raise UsageError(f"could not create a new run folder in {out!r}")
+
+
+def write_error(path, e):
+    """A failed write (a full disk, say) as one line: the file, the cause, the free space there."""
+    try:
+        free = f"{shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free / 2**20:.0f} MiB free there"
+    except OSError:
+        free = "free space unknown"
+    cause = e.strerror if isinstance(e, OSError) and e.strerror else f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+    run_dir = os.path.dirname(path)
+    then = (f"the last good checkpoint stays: free some space, then python bel.py --resume {run_dir}"
+            if os.path.exists(os.path.join(run_dir, "checkpoint.pt")) else "the files written before it are complete")
+    return RunError(f"cannot write {path} ({cause}; {free}); {then}")
+
+
+def save_atomic(obj, path):
+    """torch.save to a temporary file, then rename: a reader never sees half a file. A failed
+    write removes its temporary file and leaves the previous file as it was."""
+    tmp = path + ".tmp"
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException as e:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        if isinstance(e, Exception):
+            raise write_error(path, e) from None
+        raise
+
+
+class CsvLog:
+    """A CSV file with one flushed row per call. On resume, rows that `keep` rejects (written after
+    the checkpoint) are dropped, so the finished file equals that of a run done in one go."""
+
+    def __init__(self, path, header, keep=None):
+        self.path = path
+        rows = []
+        if keep is not None and os.path.exists(path):
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if keep(r)]
+        try:
+            with open(path + ".tmp", "w", newline="") as f:  # then a rename: a kill never leaves half a file
+                writer = csv.DictWriter(f, header)
+                writer.writeheader()
+                writer.writerows(rows)
+            os.replace(path + ".tmp", path)
+            self.file = open(path, "a", newline="")
+        except OSError as e:
+            if os.path.exists(path + ".tmp"):
+                os.remove(path + ".tmp")
+            raise write_error(path, e) from None
+        self.writer = csv.DictWriter(self.file, header)
+
+    def write(self, **row):
+        try:
+            self.writer.writerow(row)
+            self.file.flush()
+        except OSError as e:
+            raise write_error(self.path, e) from None
+
+    def close(self):
+        try:
+            self.file.close()
+        except OSError:
+            pass  # its rows were flushed, or their failure already reported
+
+
+EVAL_HEADER = ["steps", "generation", "updates", "wall_time", "update_time", "return_mean", "return_std"]
+POPULATION_HEADER = ["generation", "offspring", "brp_target", "brp_divergence", "btt_target",
+                     "trained_divergence", "return"]
+CHECKPOINT_FORMAT = 2  # 2: one batched learner for the population (1: one learner per offspring)
+PROGRESS_SECONDS = 30  # a progress line at least this often while an iteration trains
+
+
+def format_time(seconds):
+    seconds = int(seconds)
+    return f"{seconds // 3600}h{seconds // 60 % 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+class RecentRate:
+    """Units per second over the last `keep` marks: an ETA from the recent pace, not the average
+    since the start. `restart` when a phase with another pace begins."""
+
+    def __init__(self, done=0, keep=5):
+        self.marks = collections.deque(maxlen=keep + 1)
+        self.restart(done)
+
+    def restart(self, done):
+        self.marks.clear()
+        self.marks.append((time.monotonic(), done))
+
+    def mark(self, done):
+        self.marks.append((time.monotonic(), done))
+        (t0, d0), (t1, d1) = self.marks[0], self.marks[-1]
+        return max(d1 - d0, 1e-9) / max(t1 - t0, 1e-9)
+
+
+class Run:
+    """One training run's folder and bookkeeping, for bel.py and td3_baseline.py alike.
+
+    Files: config.json, eval.csv, population.csv (with `population=True`), center.pt (the
+    evaluated actor) and checkpoint.pt. Counters: env steps, generation, updates, time in updates,
+    the last evaluation. Console: a line per iteration and, while one trains, a progress line at
+    least every PROGRESS_SECONDS. Ctrl-C: `stopping` turns true, a second Ctrl-C quits at once.
+    With args.resume the folder, counters and logs continue from the checkpoint (`self.state`).
+    """
+
+    COUNTERS = ("env_steps", "generation", "updates", "update_time", "wall_time", "last_eval", "next_eval")
+
+    def __init__(self, args, algo, env, script, population=False, meta=None, **config):
+        self.args, self.algo, self.script, self.stopping = args, algo, script, False
+        self.meta = {"format": CHECKPOINT_FORMAT, "env": args.env, "obs_dim": env.observation_space.shape[0],
+                     "act_dim": env.action_space.shape[0], "hidden": list(args.hidden), "algo": algo, **(meta or {})}
+        self.env_steps = self.generation = self.updates = 0
+        self.update_time = self.wall_time = 0.0
+        self.last_eval, self.next_eval = float("nan"), args.eval_every
+        self.state = None
+        if args.resume:
+            self.dir = args.resume
+            self.state = self.load_checkpoint()
+            for k, v in self.state.pop("counters").items():
+                setattr(self, k, v)
+        else:  # first, so that an --out that cannot be written stops the run before anything runs
+            self.dir = make_run_dir(args.out, args.env, algo, args.seed)
+            self.write_config(env, config)
+        steps, gen = self.env_steps, self.generation
+        self.eval_log = CsvLog(os.path.join(self.dir, "eval.csv"), EVAL_HEADER,
+                               keep=(lambda r: int(r["steps"]) <= steps) if args.resume else None)
+        self.pop_log = CsvLog(os.path.join(self.dir, "population.csv"), POPULATION_HEADER,
+                              keep=(lambda r: int(r["generation"]) < gen) if args.resume else None) if population else None
+        self.start = time.time() - self.wall_time
+        self.rate, self.last_line = RecentRate(steps), time.monotonic()
+
+    def write_config(self, env, extra):
+        space = env.action_space
+        config = dict(vars(self.args), algo=self.algo, obs_dim=self.meta["obs_dim"], act_dim=self.meta["act_dim"],
+                      action_low=space.low.tolist(), action_high=space.high.tolist(),
+                      episode_limit=env.spec.max_episode_steps, versions=versions(), **extra)
+        config.pop("resume", None)
+        path = os.path.join(self.dir, "config.json")
+        try:
+            with open(path, "w") as f:
+                json.dump(config, f, indent=2)
+        except OSError as e:
+            raise write_error(path, e) from None
+
+    # checkpoints
+
+    def save_checkpoint(self, state):
+        """state: everything the algorithm needs to continue exactly; the counters are added here."""
+        self.wall_time = time.time() - self.start
+        counters = {k: getattr(self, k) for k in self.COUNTERS}
+        save_atomic({"meta": self.meta, "counters": counters, **state}, os.path.join(self.dir, "checkpoint.pt"))
+
+    def load_checkpoint(self):
+        path = os.path.join(self.dir, "checkpoint.pt")
+        try:
+            ckpt = torch.load(path, weights_only=False)
+            meta = ckpt.pop("meta")
+            ckpt["counters"]
+        except Exception as e:
+            raise UsageError(f"cannot read the checkpoint {path} ({type(e).__name__}); the run cannot be resumed") from None
+        if meta.get("format") != CHECKPOINT_FORMAT:
+            raise UsageError(f"the checkpoint {path} was written by an older {self.script} (one learner per "
+                             "offspring); it cannot be resumed by this one, start a new run")
+        if meta != self.meta:
+            diff = ", ".join(f"{k} {meta.get(k)!r} != {v!r}" for k, v in self.meta.items() if meta.get(k) != v)
+            raise UsageError(f"the checkpoint {path} does not match {self.dir}/config.json ({diff})")
+        return ckpt
+
+    # evaluation and the console
+
+    def eval_due(self):
+        return self.env_steps >= self.next_eval or self.env_steps >= self.args.total_steps
+
+    def evaluate(self, env, actor):
+        """The evaluation row (noise-free episodes of `actor`) and center.pt."""
+        mean, std = evaluate(env, actor, self.args.eval_episodes)
+        self.last_eval = mean
+        self.eval_log.write(steps=self.env_steps, generation=self.generation, updates=self.updates,
+                            wall_time=f"{time.time() - self.start:.2f}", update_time=f"{self.update_time:.2f}",
+                            return_mean=f"{mean:.6f}", return_std=f"{std:.6f}")
+        save_atomic(actor.state_dict(), os.path.join(self.dir, "center.pt"))
+        self.next_eval = (self.env_steps // self.args.eval_every + 1) * self.args.eval_every
+
+    def line(self, extra=""):
+        """The line after each iteration (or evaluation): steps, extra, the rate and the ETA."""
+        steps, total = self.env_steps, self.args.total_steps
+        rate = self.rate.mark(steps)
+        self.last_line = time.monotonic()
+        print(f"steps {steps}/{total} ({min(100, 100 * steps / total):5.1f}%) | {extra}{rate:.1f} steps/s | "
+              f"ETA {format_time(max(total - steps, 0) / rate)}", flush=True)
+
+    def progress(self, n_updates, members):
+        """A callback for TD3.train: at most every PROGRESS_SECONDS, updates done of this
+        iteration's n_updates and the ETA at this iteration's rate (one update per env step)."""
+        start = time.monotonic()
+
+        def report(done):
+            now = time.monotonic()
+            if now - self.last_line >= PROGRESS_SECONDS:
+                self.last_line = now
+                rate = done / (now - start)
+                eta = format_time(max(self.args.total_steps - self.env_steps - done, 0) / rate)
+                print(f"  gen {self.generation}: {done}/{n_updates} updates of this iteration | steps {self.env_steps}/"
+                      f"{self.args.total_steps} | {members * rate:.0f} updates/s | ETA {eta}", flush=True)
+
+        return report
+
+    def ctrl_c(self):
+        """A context in which the first Ctrl-C asks for a safe stop (`stopping`) and a second quits."""
+        run = self
+
+        class CtrlC:
+            def __enter__(self):
+                self.previous = signal.signal(signal.SIGINT, self.handler)
+
+            def handler(self, signum, frame):
+                if run.stopping:
+                    raise KeyboardInterrupt
+                run.stopping = True
+                print("\nCtrl-C: stopping after this iteration with a checkpoint (Ctrl-C again quits at once)",
+                      flush=True)
+
+            def __exit__(self, *exc):
+                signal.signal(signal.SIGINT, self.previous)
+
+        return CtrlC()
+
+    def close(self):
+        for log in (self.eval_log, self.pop_log):
+            if log is not None:
+                log.close()
+        if self.stopping:
+            print(f"stopped at {self.env_steps} env steps with a checkpoint; continue with:\n"
+                  f"    python {self.script} --resume {self.dir}", flush=True)
+        else:
+            print(f"done in {format_time(time.time() - self.start)}: {self.dir}", flush=True)

@@ -1,0 +1,98 @@
+"""The TD3 baseline of section 5.3: plain TD3 with Fujimoto's published defaults.
+
+    python td3_baseline.py --env HalfCheetah-v4        writes runs/<env>__td3__seed0__<time>/
+
+lr 3e-4, policy delay 2, 25k random start steps, exploration noise 0.1 and target-policy noise 0.2
+clipped at 0.5, all three times max_action (half the action range), batch 256, an evaluation every
+5k steps over 10 episodes. The same run folder as bel.py: config.json, eval.csv, center.pt (the
+evaluated actor). The learner is td3.TD3 with one member.
+"""
+import time
+
+import torch
+
+from plumbing import (Run, add_noise_args, check_args, cli, make_env, noisy_action, parser, positive_ints, quiet_known_warnings,
+                      random_action, set_threads, stream_seeds)
+from td3 import TD3, ReplayBuffer
+
+
+def build_parser():
+    p = parser("td3_baseline.py", "TD3 baseline (Fujimoto et al. 2018, published defaults)")
+    p.add_argument("--env", default="HalfCheetah-v4")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--total-steps", type=int, default=1_000_000)
+    p.add_argument("--start-steps", type=int, default=25_000, help="uniformly random steps before training")
+    p.add_argument("--eval-every", type=int, default=5_000, help="evaluate every this many env steps (Fujimoto's eval_freq)")
+    p.add_argument("--eval-episodes", type=int, default=10, help="noise-free episodes per evaluation")
+    add_noise_args(p, "times max_action (half the action range), as Fujimoto's")
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--hidden", type=positive_ints, default=(256, 256))
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--policy-delay", type=int, default=2)
+    p.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (None: torch's default)")
+    p.add_argument("--out", default="runs", help="folder for run directories")
+    return p
+
+
+def parse_args(argv=None):
+    args = build_parser().parse_args(argv)
+    args.resume = None
+    check_args(args, at_least_1=("total_steps", "start_steps", "eval_every", "eval_episodes", "batch_size",
+                                 "policy_delay"),
+               non_negative=("expl_noise", "policy_noise", "noise_clip"), positive=("lr",),
+               optional_at_least_1=("threads", "max_episode_steps"))
+    return args
+
+
+def train(args):
+    """Fujimoto's loop: random actions for the start steps, then one noisy step and one update per env step."""
+    env, eval_env = make_env(args.env, args.max_episode_steps), make_env(args.env, args.max_episode_steps)
+    space = env.action_space
+    max_action = (space.high - space.low) / 2  # Fujimoto's max_action, per dimension
+    noise = {"exploration": args.expl_noise * max_action, "policy": args.policy_noise * max_action,
+             "clip": args.noise_clip * max_action}
+    run = Run(args, "td3", env, "td3_baseline.py", threads_used=args.threads or torch.get_num_threads(),
+              noise_in_action_units={k: v.tolist() for k, v in noise.items()})
+    set_threads(args.threads or torch.get_num_threads())
+    init_seed, train_seed, env_seed, eval_seed, _ = stream_seeds(args.seed, 0)
+    torch.manual_seed(init_seed)
+    gen = torch.Generator().manual_seed(train_seed)  # random start actions, exploration, minibatches
+    agent = TD3(env.observation_space.shape[0], space.shape[0], space.low, space.high, args.hidden, lr=args.lr,
+                policy_delay=args.policy_delay, policy_noise=noise["policy"], noise_clip=noise["clip"],
+                batch_size=args.batch_size)
+    buffer = ReplayBuffer(env.observation_space.shape[0], space.shape[0], min(args.total_steps, 1_000_000))
+    expl_std = torch.as_tensor(noise["exploration"], dtype=torch.float32)
+    print(f"td3 on {args.env}, {args.total_steps} env steps -> {run.dir}", flush=True)
+    obs, _ = env.reset(seed=env_seed)
+    eval_env.reset(seed=eval_seed)
+    for t in range(args.total_steps):
+        if t < args.start_steps:
+            action = random_action(space, gen)
+        else:
+            action = noisy_action(agent.act(obs)[0], expl_std, space, gen)
+        next_obs, reward, terminated, truncated, _ = env.step(action.numpy())
+        buffer.add(obs, action, reward, next_obs, terminated)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+        run.env_steps = t + 1
+        if t == args.start_steps:
+            run.rate.restart(t)  # the training phase runs at its own pace
+        if t >= args.start_steps:
+            t0 = time.perf_counter()
+            agent.train(buffer, 1, generator=gen)
+            run.update_time += time.perf_counter() - t0
+            run.updates = agent.n_updates
+        if run.eval_due():
+            run.evaluate(eval_env, agent.get_actor(0))
+            run.line(f"eval {run.last_eval:.1f} | ")
+    run.close()
+    return run.dir
+
+
+def main(argv=None):
+    quiet_known_warnings()
+    return cli("td3_baseline.py", train, cli("td3_baseline.py", parse_args, argv))
+
+
+if __name__ == "__main__":
+    main()
