@@ -27,8 +27,9 @@ import torch
 
 from brp import brp, divergence, stratified_targets
 from btt import btt_loss
-from plumbing import (Run, RunError, UsageError, add_noise_args, check_args, cli, env_rng, load_config, make_env,
-                      parser, positive_ints, quiet_known_warnings, random_action, rollout, set_threads, stream_seeds)
+from plumbing import (Run, RunError, UsageError, add_noise_args, add_run_dir_args, check_args, cli, env_rng,
+                      load_config, make_env, parser, positive_ints, quiet_known_warnings, random_action, resume_args,
+                      rollout, set_threads, stream_seeds)
 from recombine import distill, recombine
 from td3 import TD3, Actor, ReplayBuffer, transition_rows
 
@@ -60,31 +61,15 @@ def build_parser():
     p.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
-    p.add_argument("--out", default="runs", help="folder for run directories")
-    p.add_argument("--resume", metavar="RUN_DIR", help="continue RUN_DIR from its last checkpoint, with its config")
+    add_run_dir_args(p)
     p.add_argument("--play", metavar="RUN_DIR", help="run RUN_DIR's center policy without noise and print its returns")
     p.add_argument("--episodes", type=int, default=10, help="episodes for --play")
     p.add_argument("--video", metavar="FILE", help="with --play: write a video of the first episode (.gif, or .mp4 with imageio-ffmpeg)")
     return p
 
 
-# With --resume the run's own config.json decides everything but how fast it runs.
-RESUME_OPTIONS = {"--resume", "--threads"}
-
-
 def parse_args(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(argv)
-    if args.resume:
-        given = {a.split("=")[0] for a in argv if a.startswith("--")}
-        if given - RESUME_OPTIONS:
-            raise UsageError(f"--resume takes its settings from RUN_DIR/config.json; drop "
-                             f"{', '.join(sorted(given - RESUME_OPTIONS))}")
-        cfg = load_config(args.resume)
-        keep = {"resume": args.resume, **({"threads": args.threads} if "--threads" in given else {})}
-        args = build_parser().parse_args([])
-        vars(args).update({k: v for k, v in cfg.items() if k in vars(args)}, **keep)
-        args.hidden = tuple(args.hidden)
+    args = resume_args(build_parser, sys.argv[1:] if argv is None else list(argv))
     check_args(args, at_least_1=("n_offspring", "total_steps", "warmup_steps", "eval_every", "eval_episodes",
                                  "batch_size", "buffer_size", "brp_states", "episodes"),
                non_negative=("brp_max_delta", "btt_max_delta", "alpha", "expl_noise", "policy_noise", "noise_clip"),

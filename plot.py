@@ -113,7 +113,7 @@ def plot_diversity(plt, runs, path):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("runs", nargs="+", help="run folders written by bel.py or td3.py")
+    p.add_argument("runs", nargs="+", help="run folders written by bel.py or td3_baseline.py")
     p.add_argument("--out", default="results", help="folder for results.md and the PNGs")
     args = p.parse_args(argv)
     runs = [load_run(path) for path in args.runs]

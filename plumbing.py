@@ -58,7 +58,8 @@ def cli(script, fn, *args):
 
 def parser(script, description):
     """An argparse parser whose errors are UsageErrors (one line, exit 2) and whose --help shows defaults."""
-    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                                allow_abbrev=False)  # an option is its whole name: sweep.py passes them on
 
     def error(message):
         raise UsageError(f"{message} (see python {script} --help)")
@@ -73,6 +74,34 @@ def add_noise_args(p, units):
     p.add_argument("--expl-noise", type=float, default=0.1, help=f"exploration noise std, {units}")
     p.add_argument("--policy-noise", type=float, default=0.2, help=f"TD3 target-policy noise std, {units}")
     p.add_argument("--noise-clip", type=float, default=0.5, help=f"its clip, {units}")
+
+
+# With --resume the run's own config.json decides everything but how fast it runs.
+RESUME_OPTIONS = {"--resume", "--threads"}
+
+
+def resume_args(build_parser, argv):
+    """Parses argv; with --resume RUN_DIR the settings are RUN_DIR/config.json's, and only
+    --threads may be given besides."""
+    args = build_parser().parse_args(argv)
+    if not args.resume:
+        return args
+    given = {a.split("=")[0] for a in argv if a.startswith("--")}
+    if given - RESUME_OPTIONS:
+        raise UsageError(f"--resume takes its settings from RUN_DIR/config.json; drop {', '.join(sorted(given - RESUME_OPTIONS))}")
+    cfg = load_config(args.resume)
+    keep = {"resume": args.resume, **({"threads": args.threads} if "--threads" in given else {})}
+    args = build_parser().parse_args([])
+    vars(args).update({k: v for k, v in cfg.items() if k in vars(args)}, **keep)
+    args.hidden = tuple(args.hidden)
+    return args
+
+
+def add_run_dir_args(p):
+    """--out, --run-dir and --resume, as both training scripts take them."""
+    p.add_argument("--out", default="runs", help="folder for run directories")
+    p.add_argument("--run-dir", default=None, help="write into exactly this folder instead (as sweep.py does)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue RUN_DIR from its last checkpoint, with its config")
 
 
 def positive_ints(text):
@@ -235,6 +264,17 @@ def make_run_dir(out, env_id, algo, seed):
     raise UsageError(f"could not create a new run folder in {out!r}")
 
 
+def claim_run_dir(path):
+    """--run-dir: this folder, created if need be, for a new run."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"cannot create the run folder {path!r} ({e.strerror}); give another --run-dir") from None
+    if os.path.exists(os.path.join(path, "config.json")):
+        raise UsageError(f"{path} holds a run already; continue it with --resume {path}, or give another --run-dir")
+    return path
+
+
 def write_error(path, e):
     """A failed write (a full disk, say) as one line: the file, the cause, the free space there."""
     try:
@@ -356,7 +396,7 @@ class Run:
             for k, v in self.state.pop("counters").items():
                 setattr(self, k, v)
         else:  # first, so that an --out that cannot be written stops the run before anything runs
-            self.dir = make_run_dir(args.out, args.env, algo, args.seed)
+            self.dir = claim_run_dir(args.run_dir) if args.run_dir else make_run_dir(args.out, args.env, algo, args.seed)
             self.write_config(env, config)
         steps, gen = self.env_steps, self.generation
         self.eval_log = CsvLog(os.path.join(self.dir, "eval.csv"), EVAL_HEADER,
@@ -371,7 +411,8 @@ class Run:
         config = dict(vars(self.args), algo=self.algo, obs_dim=self.meta["obs_dim"], act_dim=self.meta["act_dim"],
                       action_low=space.low.tolist(), action_high=space.high.tolist(),
                       episode_limit=env.spec.max_episode_steps, versions=versions(), **extra)
-        config.pop("resume", None)
+        for k in ("resume", "run_dir"):
+            config.pop(k, None)
         path = os.path.join(self.dir, "config.json")
         try:
             with open(path, "w") as f:

@@ -19,7 +19,7 @@ This file needs only torch and numpy: copy it alone, and `TD3(obs_dim, act_dim, 
 plain TD3 learner.
 
 On the CPU, call torch.set_flush_denormal(True) before torch starts its threads, as bel.py does
-(bel.set_threads): Adam's moments decay into subnormal floats, which slow the update by up to 12%.
+(plumbing.set_threads): Adam's moments decay into subnormal floats, which slow the update by up to 12%.
 """
 import copy
 import math

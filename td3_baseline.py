@@ -5,14 +5,17 @@
 lr 3e-4, policy delay 2, 25k random start steps, exploration noise 0.1 and target-policy noise 0.2
 clipped at 0.5, all three times max_action (half the action range), batch 256, an evaluation every
 5k steps over 10 episodes. The same run folder as bel.py: config.json, eval.csv, center.pt (the
-evaluated actor). The learner is td3.TD3 with one member.
+evaluated actor), and checkpoint.pt at the end of each episode in which an evaluation happened
+(and on Ctrl-C), from which --resume RUN_DIR continues exactly. The learner is td3.TD3 with one
+member.
 """
+import sys
 import time
 
 import torch
 
-from plumbing import (Run, add_noise_args, check_args, cli, make_env, noisy_action, parser, positive_ints, quiet_known_warnings,
-                      random_action, set_threads, stream_seeds)
+from plumbing import (Run, add_noise_args, add_run_dir_args, check_args, cli, env_rng, make_env, noisy_action, parser,
+                      positive_ints, quiet_known_warnings, random_action, resume_args, set_threads, stream_seeds)
 from td3 import TD3, ReplayBuffer
 
 
@@ -31,13 +34,12 @@ def build_parser():
     p.add_argument("--policy-delay", type=int, default=2)
     p.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (None: torch's default)")
-    p.add_argument("--out", default="runs", help="folder for run directories")
+    add_run_dir_args(p)
     return p
 
 
 def parse_args(argv=None):
-    args = build_parser().parse_args(argv)
-    args.resume = None
+    args = resume_args(build_parser, sys.argv[1:] if argv is None else list(argv))
     check_args(args, at_least_1=("total_steps", "start_steps", "eval_every", "eval_episodes", "batch_size",
                                  "policy_delay"),
                non_negative=("expl_noise", "policy_noise", "noise_clip"), positive=("lr",),
@@ -63,30 +65,59 @@ def train(args):
                 batch_size=args.batch_size)
     buffer = ReplayBuffer(env.observation_space.shape[0], space.shape[0], min(args.total_steps, 1_000_000))
     expl_std = torch.as_tensor(noise["exploration"], dtype=torch.float32)
-    print(f"td3 on {args.env}, {args.total_steps} env steps -> {run.dir}", flush=True)
-    obs, _ = env.reset(seed=env_seed)
+    obs = env.reset(seed=env_seed)[0]
     eval_env.reset(seed=eval_seed)
-    for t in range(args.total_steps):
-        if t < args.start_steps:
-            action = random_action(space, gen)
-        else:
-            action = noisy_action(agent.act(obs)[0], expl_std, space, gen)
-        next_obs, reward, terminated, truncated, _ = env.step(action.numpy())
-        buffer.add(obs, action, reward, next_obs, terminated)
-        obs = env.reset()[0] if terminated or truncated else next_obs
-        run.env_steps = t + 1
-        if t == args.start_steps:
-            run.rate.restart(t)  # the training phase runs at its own pace
-        if t >= args.start_steps:
-            t0 = time.perf_counter()
-            agent.train(buffer, 1, generator=gen)
-            run.update_time += time.perf_counter() - t0
-            run.updates = agent.n_updates
-        if run.eval_due():
-            run.evaluate(eval_env, agent.get_actor(0))
-            run.line(f"eval {run.last_eval:.1f} | ")
+    if run.state is not None:  # each checkpoint is taken at an episode's end, before its reset
+        load(run.state, agent, buffer, gen, env, eval_env)
+        obs = env.reset()[0]
+    print(f"td3 on {args.env}, {args.total_steps} env steps -> {run.dir}", flush=True)
+    checkpoint_due = False
+    with run.ctrl_c():
+        for t in range(run.env_steps, args.total_steps):
+            if t < args.start_steps:
+                action = random_action(space, gen)
+            else:
+                action = noisy_action(agent.act(obs)[0], expl_std, space, gen)
+            next_obs, reward, terminated, truncated, _ = env.step(action.numpy())
+            buffer.add(obs, action, reward, next_obs, terminated)
+            obs = next_obs
+            run.env_steps = t + 1
+            if t == args.start_steps:
+                run.rate.restart(t)  # the training phase runs at its own pace
+            if t >= args.start_steps:
+                t0 = time.perf_counter()
+                agent.train(buffer, 1, generator=gen)
+                run.update_time += time.perf_counter() - t0
+                run.updates = agent.n_updates
+            if run.eval_due():
+                run.evaluate(eval_env, agent.get_actor(0))
+                run.line(f"eval {run.last_eval:.1f} | ")
+                checkpoint_due = True
+            if terminated or truncated:
+                if checkpoint_due or run.stopping:
+                    save(run, agent, buffer, gen, env, eval_env)
+                    checkpoint_due = False
+                if run.stopping:
+                    break
+                obs, _ = env.reset()
     run.close()
     return run.dir
+
+
+def save(run, agent, buffer, gen, env, eval_env):
+    run.save_checkpoint({"learner": agent.state_dict(), "generator": gen.get_state(),
+                         "buffer": {"data": buffer.data[:buffer.size].clone(), "size": buffer.size, "ptr": buffer.ptr},
+                         "env_rngs": [env_rng(e).state for e in (env, eval_env)]})
+
+
+def load(state, agent, buffer, gen, env, eval_env):
+    agent.load_state_dict(state["learner"])
+    gen.set_state(state["generator"])
+    b = state["buffer"]
+    buffer.data[:b["size"]] = b["data"]
+    buffer.size, buffer.ptr = b["size"], b["ptr"]
+    for e, s in zip((env, eval_env), state["env_rngs"]):
+        env_rng(e).state = s
 
 
 def main(argv=None):

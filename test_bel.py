@@ -21,6 +21,7 @@ import re
 import signal
 import subprocess
 import sys
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -1513,6 +1514,141 @@ def test_bench_quick_runs_to_the_end():
     assert [line.split(".")[0] for line in lines[1:]] == ["| 1", "| 2", "| 3", "| 3", "| 3", "| 4", "| 5"]
     ratios = [float(re.search(r"\(([\d.]+)x\)", line).group(1)) for line in lines if line.startswith("| 3")]
     assert ratios[0] == 1.0 and all(r > 0 for r in ratios)
+
+
+# ------------------------------------------------------------------------------------------------
+# The TD3 baseline's resume, and sweeps (sweep.py, submitit)
+# ------------------------------------------------------------------------------------------------
+
+TD3_TINY = ["--env", "HalfCheetah-v4", "--hidden", "8,8", "--batch-size", "8", "--start-steps", "200",
+            "--eval-every", "200", "--eval-episodes", "1", "--max-episode-steps", "100", "--threads", "1"]
+
+
+def kill_at(argv, line_start, script):
+    """Starts `script` and kills it with SIGKILL when a line starting with line_start appears."""
+    proc = subprocess.Popen([sys.executable, script, *argv], cwd=HERE, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    for line in proc.stdout:
+        if line.startswith(line_start):
+            proc.kill()
+            break
+    proc.wait()
+
+
+def test_td3_baseline_resume_after_kill_equals_the_run_in_one_go(tmp_path):
+    """td3_baseline.py --resume: killed with kill -9 after a checkpoint, it ends with the eval.csv
+    and center of the run done in one go (its checkpoints come at the episode ends after evaluations)."""
+    whole = td3_baseline.main(TD3_TINY + ["--total-steps", "1200", "--out", str(tmp_path / "whole")])
+    kill_at(TD3_TINY + ["--total-steps", "1200", "--run-dir", str(tmp_path / "killed")], "steps 800/", "td3_baseline.py")
+    run_dir = str(tmp_path / "killed")
+    assert int(read_rows(run_dir, "eval.csv")[-1]["steps"]) < 1200
+    assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["counters"]["env_steps"] in (600, 800)
+    td3_baseline.main(["--resume", run_dir])
+    assert read_rows(run_dir, "eval.csv") == read_rows(whole, "eval.csv")
+    a, _ = load_center(whole)
+    b, _ = load_center(run_dir)
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
+
+
+SWEEP_RUN = ["--total-steps", "600", "--hidden", "8,8", "--batch-size", "8", "--eval-every", "200",
+             "--eval-episodes", "1", "--max-episode-steps", "100", "--threads", "1", "--warmup-steps", "200",
+             "--start-steps", "200", "--n-offspring", "2"]
+
+
+def sweep_cmd(out, *extra, algos="bel,td3", seeds="0-1"):
+    run = SWEEP_RUN if "td3" in algos.split(",") else SWEEP_RUN[:-4] + SWEEP_RUN[-2:]  # no --start-steps
+    return [sys.executable, "sweep.py", "--envs", "HalfCheetah-v4", "--seeds", seeds, "--algos", algos,
+            "--out", str(out), "--parallel", "2", *run, *extra]
+
+
+def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path):
+    """Two algos x two seeds with the local executor: one finished run folder per job at a stable
+    path, the run options where each script takes them, results.md by plot.py; a second call trains nothing."""
+    out = tmp_path / "sweep"
+    proc = subprocess.run(sweep_cmd(out), cwd=HERE, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    names = sorted(f"HalfCheetah-v4__{a}__seed{s}" for a in ("bel", "td3") for s in (0, 1))
+    assert sorted(d for d in os.listdir(out) if d.startswith("HalfCheetah")) == names
+    for name in names:
+        rows = read_eval(out / name)
+        assert int(rows[-1]["steps"]) >= 600
+        cfg = json.load(open(out / name / "config.json"))
+        assert (cfg["n_offspring"] == 2 and cfg["warmup_steps"] == 200) if "bel" in name else cfg["start_steps"] == 200
+        assert cfg["seed"] == int(name[-1]) and cfg["hidden"] == [8, 8]
+    table = (out / "results.md").read_text()
+    assert "| HalfCheetah-v4 | bel | 2 | 600 |" in table and "| HalfCheetah-v4 | td3 | 2 | 600 |" in table
+    stamps = {name: os.path.getmtime(out / name / "eval.csv") for name in names}
+    again = subprocess.run(sweep_cmd(out), cwd=HERE, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and "4 done, 0 to run" in again.stdout
+    assert stamps == {name: os.path.getmtime(out / name / "eval.csv") for name in names}
+
+
+def test_sweep_resumes_a_job_killed_mid_run(tmp_path):
+    """kill -9 of the sweep and its job mid-run; the same command again resumes the run from its
+    checkpoint and ends with the eval.csv returns of an uninterrupted run."""
+    longer = ["--total-steps", "1400"]
+    whole = tmp_path / "whole"
+    assert subprocess.run(sweep_cmd(whole, *longer, algos="bel", seeds="0"), cwd=HERE, capture_output=True,
+                          timeout=600).returncode == 0
+    out = tmp_path / "killed"
+    run_dir = out / "HalfCheetah-v4__bel__seed0"
+    proc = subprocess.Popen(sweep_cmd(out, *longer, algos="bel", seeds="0"), cwd=HERE, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not (os.path.exists(run_dir / "checkpoint.pt") and len(read_eval(run_dir)) >= 2):
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert int(read_eval(run_dir)[-1]["steps"]) < 1400
+    again = subprocess.run(sweep_cmd(out, *longer, algos="bel", seeds="0"), cwd=HERE, capture_output=True,
+                           text=True, timeout=600)
+    assert again.returncode == 0 and "0 done, 1 to run" in again.stdout, again.stdout + again.stderr[-2000:]
+    assert [r["return_mean"] for r in read_eval(run_dir)] == [r["return_mean"] for r in read_eval(whole / run_dir.name)]
+
+
+@pytest.mark.parametrize("change, message", [
+    (["--algos", "bel,nope"], "unknown algo nope"),
+    (["--envs", "NoSuchEnv-v0"], "cannot make env"),
+    (["--seeds", "5-3"], "empty range"),
+    (["--nope", "1"], "no script of this grid takes --nope 1"),
+    (["--seed", "3"], "--seed is set by the grid"),
+])
+def test_bad_grid_is_one_line_and_exit_2_before_any_job(change, message, tmp_path):
+    cmd = sweep_cmd(tmp_path / "sweep")
+    for flag, value in zip(change[::2], change[1::2]):
+        if flag in cmd:
+            cmd[cmd.index(flag) + 1] = value
+        else:
+            cmd += [flag, value]
+    proc = subprocess.run(cmd, cwd=HERE, capture_output=True, text=True, timeout=120)
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(err) == 1 and message in err[0], proc.stderr
+    assert not os.path.exists(tmp_path / "sweep")
+
+
+def test_sweep_submits_to_slurm_with_its_flags(tmp_path):
+    """No SLURM here: stand-ins for sbatch (it records the script it is given) and srun on PATH. The
+    array job asks for the partition, time limit, CPUs, GPUs and parallelism given, and for the
+    signal before the time limit on which submitit checkpoints and requeues the job."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "sbatch").write_text('#!/bin/bash\nfor a in "$@"; do [ -f "$a" ] && cat "$a" >> "$SBATCH_LOG"; done\n'
+                                    'echo "Submitted batch job 4242"\n')
+    (bin_dir / "srun").write_text("#!/bin/bash\nexit 0\n")
+    for f in ("sbatch", "srun"):
+        os.chmod(bin_dir / f, 0o755)
+    log = tmp_path / "sbatch.log"
+    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "SBATCH_LOG": str(log)}
+    cmd = sweep_cmd(tmp_path / "sweep", "--cluster", "slurm", "--partition", "gpu", "--time-min", "90",
+                    "--cpus", "4", "--gpus", "1")
+    cmd[cmd.index("--parallel") + 1] = "3"
+    proc = subprocess.run(cmd, cwd=HERE, capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.count("SLURM job 4242_") == 4
+    script = log.read_text()
+    for line in ("#SBATCH --array=0-3%3", "#SBATCH --partition=gpu", "#SBATCH --time=90",
+                 "#SBATCH --cpus-per-task=4", "#SBATCH --gpus-per-node=1", "#SBATCH --signal=USR2@"):
+        assert line in script, line
 
 
 def test_play_video_writes_a_gif_or_says_why(first_run, tmp_path):

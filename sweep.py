@@ -1,0 +1,217 @@
+"""A grid of runs through submitit: every (env, seed, algo) is one job with one run folder.
+
+    python sweep.py --envs HalfCheetah-v4,Walker2d-v4 --seeds 0-9 --algos bel,td3-ensemble,td3 \\
+        --out sweeps/NAME [--cluster local|slurm] [--parallel N] [run options]
+
+Algos: bel, td3-ensemble (bel.py --ensemble), td3 (td3_baseline.py), and Figure 3's ablations
+bel-no-brp (--brp-max-delta 0), bel-no-btt (--alpha 0), bel-distill (--recombine distill).
+Run options (--total-steps, --hidden, ...) go to every run whose script takes them.
+
+Each job's folder is OUT/<env>__<algo>__seed<seed> (no timestamp). Calling the same command again
+skips the finished runs and resumes the others from their checkpoints; a SLURM job that is
+preempted or reaches its time limit requeues itself and resumes (submitit's checkpointing). With
+the local executor the sweep waits for its jobs, then runs plot.py: OUT/results.md and the PNGs.
+With SLURM it submits and returns; call it again once the jobs are done for the table.
+"""
+import importlib
+import os
+import sys
+import time
+
+from plumbing import UsageError, cli, make_env, parser, quiet_known_warnings
+
+ALGOS = {"bel": ("bel", []), "td3-ensemble": ("bel", ["--ensemble"]), "td3": ("td3_baseline", []),
+         "bel-no-brp": ("bel", ["--brp-max-delta", "0"]), "bel-no-btt": ("bel", ["--alpha", "0"]),
+         "bel-distill": ("bel", ["--recombine", "distill"])}
+GRID_OPTIONS = {"--env", "--seed", "--out", "--run-dir", "--resume", "--play", "--ensemble"}
+
+
+def build_parser():
+    p = parser("sweep.py", __doc__.split("\n")[0])
+    p.add_argument("--envs", required=True, help="comma-separated gymnasium env ids")
+    p.add_argument("--seeds", required=True, help="a range such as 0-9, or a list such as 0,3,7")
+    p.add_argument("--algos", required=True, help=f"comma-separated, of {', '.join(ALGOS)}")
+    p.add_argument("--out", required=True, help="the sweep's folder: one run folder per job, results.md")
+    p.add_argument("--cluster", choices=["local", "slurm"], default="local")
+    p.add_argument("--parallel", type=int, default=1, help="jobs at a time (local), array parallelism (slurm)")
+    p.add_argument("--partition", default=None, help="SLURM partition")
+    p.add_argument("--time-min", type=int, default=24 * 60, help="SLURM time limit per job, minutes")
+    p.add_argument("--cpus", type=int, default=2, help="SLURM CPUs per job")
+    p.add_argument("--gpus", type=int, default=0, help="SLURM GPUs per job")
+    return p
+
+
+def parse_seeds(text):
+    try:
+        if "-" in text:
+            lo, hi = (int(x) for x in text.split("-"))
+            seeds = list(range(lo, hi + 1))
+        else:
+            seeds = [int(x) for x in text.split(",")]
+    except ValueError:
+        raise UsageError(f"--seeds takes a range such as 0-9 or a list such as 0,3,7, got {text!r}") from None
+    if not seeds:
+        raise UsageError(f"--seeds {text!r} is an empty range")
+    return seeds
+
+
+def split_options(tokens):
+    """Run options as [option, value...] groups: each starts at a --flag."""
+    groups = []
+    for token in tokens:
+        if token.startswith("--"):
+            groups.append([token])
+        elif groups:
+            groups[-1].append(token)
+        else:
+            raise UsageError(f"{token!r} is not a run option (they start with --)")
+    return groups
+
+
+def takes(script, group):
+    """Whether `script`'s parser accepts this option group (and its value)."""
+    try:
+        _, unknown = importlib.import_module(script).build_parser().parse_known_args(group)
+    except UsageError:
+        return False
+    return not unknown
+
+
+def parse_args(argv=None):
+    args, rest = build_parser().parse_known_args(sys.argv[1:] if argv is None else argv)
+    args.envs = [e for e in args.envs.split(",") if e]
+    args.algos = [a for a in args.algos.split(",") if a]
+    args.seeds = parse_seeds(args.seeds)
+    unknown = [a for a in args.algos if a not in ALGOS]
+    if unknown or not args.algos:
+        raise UsageError(f"unknown algo {', '.join(unknown) or '(none)'}; choose from {', '.join(ALGOS)}")
+    if args.parallel < 1:
+        raise UsageError(f"--parallel must be at least 1, got {args.parallel}")
+    for env in args.envs or [""]:
+        make_env(env).close()  # one line for an unknown env, before any job starts
+    scripts = sorted({ALGOS[a][0] for a in args.algos})
+    args.options = {s: [] for s in scripts}
+    for group in split_options(rest):
+        if group[0].split("=")[0] in GRID_OPTIONS:
+            raise UsageError(f"{group[0]} is set by the grid; drop it")
+        takers = [s for s in scripts if takes(s, group)]
+        if not takers:
+            raise UsageError(f"no script of this grid takes {' '.join(group)} ({', '.join(s + '.py' for s in scripts)})")
+        for s in takers:
+            args.options[s] += group
+    return args
+
+
+class Job:
+    """One (env, seed, algo) run. Calling it again continues the same folder: done runs return at
+    once, runs with a checkpoint resume, others start. On preemption or timeout submitit calls
+    `checkpoint`, which requeues this same job."""
+
+    def __init__(self, script, argv, run_dir):
+        self.script, self.argv, self.run_dir = script, argv, run_dir
+
+    def __call__(self):
+        quiet_known_warnings()
+        module = importlib.import_module(self.script)
+        state = status(self.run_dir)
+        if state == "resume":
+            module.main(["--resume", self.run_dir])
+        elif state == "new":
+            module.main(self.argv + ["--run-dir", self.run_dir])
+        return self.run_dir
+
+    def checkpoint(self, *args, **kwargs):
+        import submitit
+        return submitit.helpers.DelayedSubmission(self)
+
+
+def status(run_dir):
+    """'done' (its last evaluation reached --total-steps), 'resume' (a checkpoint) or 'new'."""
+    import csv
+    import json
+    try:
+        with open(os.path.join(run_dir, "config.json")) as f:
+            total = json.load(f)["total_steps"]
+        with open(os.path.join(run_dir, "eval.csv")) as f:
+            rows = list(csv.DictReader(f))
+        if rows and int(rows[-1]["steps"]) >= total:
+            return "done"
+    except (OSError, ValueError, KeyError):
+        pass
+    return "resume" if os.path.exists(os.path.join(run_dir, "checkpoint.pt")) else "new"
+
+
+def jobs(args):
+    for env in args.envs:
+        for algo in args.algos:
+            script, extra = ALGOS[algo]
+            for seed in args.seeds:
+                run_dir = os.path.join(args.out, f"{env}__{algo}__seed{seed}")
+                yield Job(script, ["--env", env, "--seed", str(seed), *extra, *args.options[script]], run_dir)
+
+
+def executor(args):
+    import submitit
+    folder = os.path.join(args.out, "submitit", "%j")
+    if args.cluster == "local":
+        return submitit.LocalExecutor(folder=folder)
+    try:
+        ex = submitit.AutoExecutor(folder=folder, cluster="slurm")
+    except RuntimeError as e:  # submitit's check for srun
+        raise UsageError(f"--cluster slurm needs SLURM here ({e}); use --cluster local") from None
+    ex.update_parameters(timeout_min=args.time_min, cpus_per_task=args.cpus, gpus_per_node=args.gpus or None,
+                         slurm_array_parallelism=args.parallel, name="bel-sweep",
+                         **({"slurm_partition": args.partition} if args.partition else {}))
+    return ex
+
+
+def sweep(args):
+    todo = [job for job in jobs(args) if status(job.run_dir) != "done"]
+    total = len(args.envs) * len(args.algos) * len(args.seeds)
+    print(f"sweep of {total} runs in {args.out}: {total - len(todo)} done, {len(todo)} to run ({args.cluster})",
+          flush=True)
+    os.makedirs(args.out, exist_ok=True)
+    ex = executor(args)
+    if args.cluster == "slurm":
+        submitted = ex.submit_array(todo) if todo else []
+        for job, s in zip(todo, submitted):
+            print(f"  {os.path.basename(job.run_dir)}: SLURM job {s.job_id}", flush=True)
+        print("submitted; run the same command again once they are done for the table", flush=True)
+        return
+    running = []
+    while todo or running:
+        while todo and len(running) < args.parallel:
+            job = todo.pop(0)
+            running.append((job, ex.submit(job)))
+        time.sleep(0.5)
+        for job, s in [r for r in running if r[1].done()]:
+            running.remove((job, s))
+            try:
+                s.result()
+                print(f"  {os.path.basename(job.run_dir)}: {status(job.run_dir)}", flush=True)
+            except Exception as e:  # the job's own one-line error is in its log
+                print(f"  {os.path.basename(job.run_dir)}: failed ({str(e).strip().splitlines()[-1]}); "
+                      f"log in {s.paths.stderr}", flush=True)
+    plot(args)
+
+
+def plot(args):
+    import plot as plot_py
+    runs = [job.run_dir for job in jobs(args) if status(job.run_dir) == "done"]
+    if not runs:
+        print("no finished runs to tabulate", flush=True)
+        return
+    try:
+        plot_py.main([*runs, "--out", args.out])
+    except SystemExit as e:  # plot.py says why (no matplotlib); results.md is written
+        if e.code:
+            print(f"sweep.py: plot.py exited {e.code}; {args.out}/results.md is written", flush=True)
+
+
+def main(argv=None):
+    quiet_known_warnings()
+    cli("sweep.py", sweep, cli("sweep.py", parse_args, argv))
+
+
+if __name__ == "__main__":
+    main()
