@@ -65,13 +65,14 @@ def build_parser():
     p.add_argument("--play", metavar="RUN_DIR", help="run RUN_DIR's center policy without noise and print its returns")
     p.add_argument("--episodes", type=int, default=10, help="episodes for --play")
     p.add_argument("--video", metavar="FILE", help="with --play: write a video of the first episode (.gif, or .mp4 with imageio-ffmpeg)")
+    p.add_argument("--video-steps", type=int, default=200, help="with --video: the episode's first this many steps")
     return p
 
 
 def parse_args(argv=None):
     args = resume_args(build_parser, sys.argv[1:] if argv is None else list(argv))
     check_args(args, at_least_1=("n_offspring", "total_steps", "warmup_steps", "eval_every", "eval_episodes",
-                                 "batch_size", "buffer_size", "brp_states", "episodes"),
+                                 "batch_size", "buffer_size", "brp_states", "episodes", "video_steps"),
                non_negative=("brp_max_delta", "btt_max_delta", "alpha", "expl_noise", "policy_noise", "noise_clip"),
                positive=("sigma", "lr"), optional_at_least_1=("threads", "max_episode_steps"))
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -282,8 +283,10 @@ def train(args):
 def play(args):
     """--play: the run's center policy, without noise, for --episodes episodes; --video FILE records the first."""
     cfg = load_config(args.play)
-    env_kwargs = {"render_mode": "rgb_array"} if args.video else {}
-    env = make_env(cfg["env"], cfg.get("max_episode_steps"), **env_kwargs)
+    env = make_env(cfg["env"], cfg.get("max_episode_steps"), **({"render_mode": "rgb_array"} if args.video else {}))
+    if args.video and has_track_camera(env):  # follow the body, in small frames for a light file
+        env = make_env(cfg["env"], cfg.get("max_episode_steps"), render_mode="rgb_array", camera_name="track",
+                       width=200, height=200)
     actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
     path = os.path.join(args.play, "center.pt")
     try:
@@ -301,7 +304,7 @@ def play(args):
                              "set MUJOCO_GL=egl or MUJOCO_GL=osmesa where that backend is installed") from None
     returns = []
     for k in range(args.episodes):
-        ret = rollout(env, actor, frames=frames if k == 0 else None)[0]
+        ret = rollout(env, actor, frames=frames if k == 0 else None, max_frames=args.video_steps)[0]
         returns.append(ret)
         print(f"episode {k + 1}: return {ret:.1f}", flush=True)
     print(f"{cfg['env']}, center of {args.play}: {np.mean(returns):.1f} +- {np.std(returns):.1f} over {len(returns)} episodes")
@@ -313,6 +316,13 @@ def play(args):
             raise UsageError(f"cannot write {args.video} ({type(e).__name__}: {e}); a .gif needs only pillow, "
                              ".mp4 needs pip install imageio-ffmpeg") from None
         print(f"wrote {args.video} ({len(frames)} frames)")
+
+
+def has_track_camera(env):
+    """Whether a MuJoCo env's model has the camera named "track" (HalfCheetah, Walker2d, Hopper, Ant do)."""
+    import mujoco
+    model = getattr(env.unwrapped, "model", None)
+    return model is not None and mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "track") >= 0
 
 
 def main(argv=None):

@@ -204,8 +204,9 @@ def noisy_action(action, std, space, generator):
     return torch.clamp(action + std * noise, torch.as_tensor(space.low), torch.as_tensor(space.high))
 
 
-def rollout(env, actor, noise_std=0.0, generator=None, frames=None):
-    """One episode of `actor` (on the CPU), with exploration noise of std noise_std in action units.
+def rollout(env, actor, noise_std=0.0, generator=None, frames=None, max_frames=None):
+    """One episode of `actor` (on the CPU), with exploration noise of std noise_std in action units;
+    with `frames`, the rendered frames of its first max_frames steps (all if None) are appended.
 
     Returns (episode return, length, transitions as ReplayBuffer rows).
     """
@@ -218,7 +219,7 @@ def rollout(env, actor, noise_std=0.0, generator=None, frames=None):
             action = noisy_action(action, noise_std, env.action_space, generator)
         action = action.numpy()
         next_obs, reward, terminated, truncated, _ = env.step(action)
-        if frames is not None:
+        if frames is not None and (max_frames is None or len(steps) < max_frames):
             frames.append(env.render())
         steps.append((obs, action, reward, next_obs, terminated))
         episode_return += float(reward)

@@ -23,6 +23,7 @@ from plumbing import UsageError, cli, make_env, parser, quiet_known_warnings
 ALGOS = {"bel": ("bel", []), "td3-ensemble": ("bel", ["--ensemble"]), "td3": ("td3_baseline", []),
          "bel-no-brp": ("bel", ["--brp-max-delta", "0"]), "bel-no-btt": ("bel", ["--alpha", "0"]),
          "bel-distill": ("bel", ["--recombine", "distill"])}
+LOCAL_TIMEOUT_MIN = 30 * 24 * 60  # a local job runs until it is done
 GRID_OPTIONS = {"--env", "--seed", "--out", "--run-dir", "--resume", "--play", "--ensemble"}
 
 
@@ -154,7 +155,9 @@ def executor(args):
     import submitit
     folder = os.path.join(args.out, "submitit", "%j")
     if args.cluster == "local":
-        return submitit.LocalExecutor(folder=folder)
+        ex = submitit.LocalExecutor(folder=folder)
+        ex.update_parameters(timeout_min=LOCAL_TIMEOUT_MIN)  # submitit's local default is 2 minutes
+        return ex
     try:
         ex = submitit.AutoExecutor(folder=folder, cluster="slurm")
     except RuntimeError as e:  # submitit's check for srun
