@@ -143,6 +143,7 @@ class Population:
         if self.run.eval_due():
             self.run.evaluate(self.eval_env, self.center)
             self.checkpoint()
+        self.run.rate.restart(self.run.env_steps)  # training runs at another pace than the warm-up
 
     def train(self, n_updates, actor_loss):
         """Every learner takes n_updates TD3 steps on its own minibatches, with progress lines."""

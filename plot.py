@@ -85,6 +85,7 @@ def plot_curves(plt, groups, path):
             ax.plot(steps, mean, label=f"{algo} ({len(runs)} seeds)")
             ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
         ax.set(title=env, xlabel="env steps (all offspring and warm-up)", ylabel="evaluation return")
+        ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")  # 50k, not 50000 run into its neighbours
         ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)

@@ -29,6 +29,14 @@ import torch
 from torch import nn
 
 
+def bounds(action_low, action_high, device="cpu"):
+    """The action bounds as float32 tensors: low, high, and the half range (scale) and midpoint
+    (offset) that map tanh's [-1, 1] onto them."""
+    low = torch.as_tensor(action_low, dtype=torch.float32, device=device)
+    high = torch.as_tensor(action_high, dtype=torch.float32, device=device)
+    return low, high, (high - low) / 2, (high + low) / 2
+
+
 class Actor(nn.Module):
     """One deterministic policy: a ReLU MLP of nn.Linear layers, tanh output scaled to
     [action_low, action_high]. BRP, BTT and recombination work on these; see TD3.get_actor."""
@@ -40,10 +48,9 @@ class Actor(nn.Module):
         for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
             layers += [nn.Linear(fan_in, fan_out), nn.ReLU()]
         self.net = nn.Sequential(nn.Sequential(*layers[:-1]), nn.Tanh())
-        low = torch.as_tensor(action_low, dtype=torch.float32)
-        high = torch.as_tensor(action_high, dtype=torch.float32)
-        self.register_buffer("scale", (high - low) / 2)
-        self.register_buffer("offset", (high + low) / 2)
+        _, _, scale, offset = bounds(action_low, action_high)
+        self.register_buffer("scale", scale)
+        self.register_buffer("offset", offset)
 
     def forward(self, obs):
         return self.offset + self.scale * self.net(obs)
@@ -138,9 +145,7 @@ class TD3:
         self.noise_clip = torch.as_tensor(noise_clip, dtype=torch.float32, device=device)
         self.policy_delay = policy_delay
         self.action_low, self.action_high = np.asarray(action_low), np.asarray(action_high)
-        self.low = torch.as_tensor(action_low, dtype=torch.float32, device=device)
-        self.high = torch.as_tensor(action_high, dtype=torch.float32, device=device)
-        self.scale, self.offset = (self.high - self.low) / 2, (self.high + self.low) / 2
+        self.low, self.high, self.scale, self.offset = bounds(action_low, action_high, device)
         self.actor = MLPs(n, [obs_dim, *hidden, act_dim]).to(device)
         self.critic = MLPs(2 * n, [obs_dim + act_dim, *hidden, 1]).to(device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
