@@ -277,6 +277,8 @@ def train(args):
                 btt_targets = stratified_targets(n, args.btt_max_delta, pop.main_gen)
                 pop.next_generation(children, brp_targets, btt_targets, states)
             pop.end_iteration(returns)  # evaluation, checkpoint and the iteration's line
+        if run.stopping and run.checkpointed != run.env_steps:  # Ctrl-C came between two iterations
+            pop.checkpoint()
     run.close()
     return run.dir
 

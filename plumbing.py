@@ -390,7 +390,7 @@ class Run:
         self.env_steps = self.generation = self.updates = 0
         self.update_time = self.wall_time = 0.0
         self.last_eval, self.next_eval = float("nan"), args.eval_every
-        self.state = None
+        self.state, self.checkpointed = None, None  # checkpointed: env steps of the last checkpoint written
         if args.resume:
             self.dir = args.resume
             self.state = self.load_checkpoint()
@@ -428,6 +428,7 @@ class Run:
         self.wall_time = time.time() - self.start
         counters = {k: getattr(self, k) for k in self.COUNTERS}
         save_atomic({"meta": self.meta, "counters": counters, **state}, os.path.join(self.dir, "checkpoint.pt"))
+        self.checkpointed = self.env_steps
 
     def load_checkpoint(self):
         path = os.path.join(self.dir, "checkpoint.pt")

@@ -1312,7 +1312,8 @@ def test_ctrl_c_stops_at_the_next_iteration_with_a_checkpoint(tmp_path):
     run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
     assert f"python bel.py --resume {run_dir}" in out
     ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
-    assert ckpt["counters"]["env_steps"] > 800  # written at the stop, after the iteration that had begun
+    stopped_at = int(re.search(r"stopped at (\d+) env steps", out).group(1))
+    assert ckpt["counters"]["env_steps"] == stopped_at >= 800  # the checkpoint is at the stop
 
 
 # ------------------------------------------------------------------------------------------------
