@@ -38,6 +38,14 @@ def code(cfg):
             for c in ([cfg["git"]] if "git" in cfg else []) + cfg.get("resumed_with", []) if "commit" in c]
 
 
+def format_seeds(seeds):
+    """The seeds as sweep.py's --seeds takes them: 0-2 for a range, 0,3,7 otherwise."""
+    seeds = sorted(seeds)
+    if len(seeds) > 1 and seeds == list(range(seeds[0], seeds[-1] + 1)):
+        return f"{seeds[0]}-{seeds[-1]}"
+    return ",".join(map(str, seeds))
+
+
 def format_hours(seconds):
     return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
 
@@ -75,8 +83,8 @@ def curve(runs):
 
 
 def table(groups):
-    """Markdown: final (last evaluation) and best returns per group, mean +- std over seeds (ddof 0),
-    each seed's final in seed order, the mean wall time per run, and the commits that wrote the runs."""
+    """Markdown: each group's seeds, final (last evaluation) and best returns, mean +- std over seeds
+    (ddof 0), each seed's final in seed order, the mean wall time per run, and the commits behind it."""
     lines = ["| env | algorithm | seeds | env steps | final return | best return | final per seed | "
              "wall time per run | code |", "|---|---|---|---|---|---|---|---|---|"]
     for (env, algo), runs in groups.items():
@@ -85,7 +93,8 @@ def table(groups):
         best = np.array([r["returns"].max() for r in runs])
         steps = min(int(r["steps"][-1]) for r in runs)
         commits = list(dict.fromkeys(c for r in runs for c in r["code"])) or ["not recorded"]
-        lines.append(f"| {env} | {algo} | {len(runs)} | {steps} | {final.mean():.1f} ± {final.std():.1f} | "
+        seeds = format_seeds(r["seed"] for r in runs)
+        lines.append(f"| {env} | {algo} | {seeds} | {steps} | {final.mean():.1f} ± {final.std():.1f} | "
                      f"{best.mean():.1f} ± {best.std():.1f} | {' / '.join(f'{x:.1f}' for x in final)} | "
                      f"{format_hours(np.mean([r['wall_time'] for r in runs]))} | {', '.join(commits)} |")
     return "\n".join(lines)
@@ -99,7 +108,8 @@ def plot_curves(plt, groups, path):
             if e != env:
                 continue
             steps, mean, std = curve(runs)
-            ax.plot(steps, mean, label=f"{algo} ({len(runs)} seeds)")
+            seeds = format_seeds(r["seed"] for r in runs)
+            ax.plot(steps, mean, label=f"{algo} (seed{'s' if len(runs) > 1 else ''} {seeds})")
             ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
         ax.set(title=env, xlabel="env steps (all offspring and warm-up)", ylabel="evaluation return")
         ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")  # 50k, not 50000 run into its neighbours

@@ -1843,7 +1843,7 @@ def test_plot_groups_runs_and_tables_final_and_best(first_run, tmp_path):
         assert e.code == 1
         has_mpl = False
     table = (out / "results.md").read_text().splitlines()
-    assert len(table) == 3 and "| HalfCheetah-v4 | bel | 2 |" in table[2]
+    assert len(table) == 3 and "| HalfCheetah-v4 | bel | 0-1 |" in table[2]
     runs = [[float(r["return_mean"]) for r in read_eval(d)] for d in (first_run, seed1)]
     final, best = np.array([r[-1] for r in runs]), np.array([max(r) for r in runs])
     cells = [c.strip() for c in table[2].split("|")[1:-1]]
@@ -1855,6 +1855,15 @@ def test_plot_groups_runs_and_tables_final_and_best(first_run, tmp_path):
     assert cells[7] == f"{minutes:.0f} min" and cells[8] == (head + dirty if head else "not recorded")
     assert (out / "learning_curves.png").exists() == has_mpl
     assert (out / "diversity.png").exists() == has_mpl
+
+
+def test_plot_names_the_seeds_as_sweep_takes_them():
+    """A table row names its seeds (a grid still filling up shows which), in sweep.py's --seeds form."""
+    import plot
+    import sweep
+    for seeds, text in [([2, 0, 1], "0-2"), ([1], "1"), ([0, 3, 7], "0,3,7"), ([4, 5], "4-5")]:
+        assert plot.format_seeds(seeds) == text
+        assert sweep.parse_seeds(text) == sorted(seeds)
 
 
 def test_readme_tables_are_plot_tables_of_the_committed_runs():
@@ -1954,7 +1963,7 @@ def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path):
         assert (cfg["n_offspring"] == 2 and cfg["warmup_steps"] == 200) if "bel" in name else cfg["start_steps"] == 200
         assert cfg["seed"] == int(name[-1]) and cfg["hidden"] == [8, 8]
     table = (out / "results.md").read_text()
-    assert "| HalfCheetah-v4 | bel | 2 | 600 |" in table and "| HalfCheetah-v4 | td3 | 2 | 600 |" in table
+    assert "| HalfCheetah-v4 | bel | 0-1 | 600 |" in table and "| HalfCheetah-v4 | td3 | 0-1 | 600 |" in table
     stamps = {name: os.path.getmtime(out / name / "eval.csv") for name in names}
     again = subprocess.run(sweep_cmd(out), cwd=HERE, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and "4 done, 0 to run" in again.stdout
