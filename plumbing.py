@@ -57,9 +57,16 @@ def cli(script, fn, *args):
         sys.exit(130)
 
 
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """argparse's, less the "(default: None)" of options that are off unless given."""
+
+    def _get_help_string(self, action):
+        return action.help if action.default is None else super()._get_help_string(action)
+
+
 def parser(script, description):
     """An argparse parser whose errors are UsageErrors (one line, exit 2) and whose --help shows defaults."""
-    p = argparse.ArgumentParser(description=description, formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    p = argparse.ArgumentParser(description=description, formatter_class=DefaultsHelpFormatter,
                                 allow_abbrev=False)  # an option is its whole name: sweep.py passes them on
 
     def error(message):

@@ -1302,7 +1302,21 @@ def test_noise_conventions_on_bounds_not_one(script, tmp_path):
 def test_td3_evaluates_every_5000_steps_by_default():
     """td3.py's default evaluation interval is Fujimoto's eval_freq, 5e3."""
     help_text = td3_baseline.build_parser().format_help()
-    assert re.search(r"--eval-every EVAL_EVERY.*?\(default: (\d+)\)", help_text, re.S).group(1) == "5000"
+    assert re.search(r"\n  --eval-every EVAL_EVERY.*?\(default: (\d+)\)", help_text, re.S).group(1) == "5000"
+
+
+@pytest.mark.parametrize("script", ["bel", "td3_baseline"])
+def test_help_shows_every_default(script):
+    """--help gives each option that has a default with it, and no "(default: None)" for options
+    that are off unless given."""
+    import argparse
+    p = {"bel": bel, "td3_baseline": td3_baseline}[script].build_parser()
+    sections = {s.split()[0]: " ".join(s.split()) for s in re.split(r"\n  (?=-)", p.format_help())[1:]}
+    assert not any("(default: None)" in s for s in sections.values())
+    shown = [a for a in p._actions if a.option_strings and all(a.default is not x for x in (None, False, argparse.SUPPRESS))]
+    assert len(shown) >= 10
+    for a in shown:
+        assert f"(default: {a.default})" in sections[a.option_strings[0]], sections[a.option_strings[0]]
 
 
 def test_same_seed_same_run(first_run, tmp_path):
