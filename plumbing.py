@@ -317,7 +317,7 @@ def write_error(path, e):
         free = "free space unknown"
     cause = e.strerror if isinstance(e, OSError) and e.strerror else f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
     run_dir = os.path.dirname(path)
-    then = (f"the last good checkpoint stays: free some space, then python bel.py --resume {run_dir}"
+    then = (f"the last good checkpoint stays: free some space, then resume with --resume {run_dir}"
             if os.path.exists(os.path.join(run_dir, "checkpoint.pt")) else "the files written before it are complete")
     return RunError(f"cannot write {path} ({cause}; {free}); {then}")
 

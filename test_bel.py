@@ -1418,6 +1418,7 @@ def test_full_disk_is_one_line_exit_1_and_resume_finishes_the_run(name, first_ru
     run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
     assert exit_info.value.code == 1 and len(err) == 1, err
     assert f"cannot write {os.path.join(run_dir, name)}" in err[0] and "MiB free there" in err[0]
+    assert err[0].startswith("bel.py: error: ") and err[0].endswith(f"then resume with --resume {run_dir}")
     assert not [f for f in os.listdir(run_dir) if f.endswith(".tmp")]
     assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["counters"]["env_steps"] == 400
     monkeypatch.undo()
