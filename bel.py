@@ -37,12 +37,12 @@ from td3 import TD3, Actor, ReplayBuffer, transition_rows
 def build_parser():
     p = parser("bel.py", __doc__.split("\n")[0])
     p.add_argument("--env", default="HalfCheetah-v4", help="gymnasium env id with a bounded Box action space")
-    p.add_argument("--seed", type=int, default=0, help="seeds torch, numpy and the envs")
+    p.add_argument("--seed", type=int, default=0, help="every random stream (torch generators, env resets) derives from it")
     p.add_argument("--total-steps", type=int, default=1_000_000, help="env steps of all offspring, warm-up included")
     p.add_argument("--n-offspring", type=int, default=5, help="population size lambda")
-    p.add_argument("--brp-max-delta", type=float, default=0.1, help="Delta_max of BRP targets (0: no BRP)")
+    p.add_argument("--brp-max-delta", type=float, default=0.1, help="Delta_max of BRP targets; 0: no BRP")
     p.add_argument("--btt-max-delta", type=float, default=1.0, help="Delta_max of BTT targets")
-    p.add_argument("--alpha", type=float, default=1.0, help="weight of the BTT term in eq. 8 (0: no BTT)")
+    p.add_argument("--alpha", type=float, default=1.0, help="weight of the BTT term in eq. 8; 0: no BTT")
     p.add_argument("--sigma", type=float, default=0.1, help="sigma_BTT of eq. 8")
     p.add_argument("--recombine", choices=["linear", "distill"], default="linear",
                    help="the new center: rank-weighted mean of the offspring (section 4.1) or eq. 9")
@@ -52,7 +52,7 @@ def build_parser():
     p.add_argument("--eval-every", type=int, default=10_000, help="evaluate the center every this many env steps")
     p.add_argument("--eval-episodes", type=int, default=10, help="noise-free episodes per evaluation")
     p.add_argument("--batch-size", type=int, default=256, help="minibatch of each learner per update")
-    p.add_argument("--hidden", type=positive_ints, default=(256, 256), help="actor and critic layer sizes")
+    p.add_argument("--hidden", type=positive_ints, default="256,256", help="actor and critic layer sizes")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate, actor and critics")
     p.add_argument("--gamma", type=float, default=0.99, help="discount")
     p.add_argument("--tau", type=float, default=0.005, help="polyak rate of the target networks")
@@ -62,7 +62,7 @@ def build_parser():
     p.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
     p.add_argument("--threads", type=int, default=None, help="torch threads; all cores if not given")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu",
-                   help="where the buffer and the updates run (roll-outs, BRP and recombination stay on the CPU)")
+                   help="where the buffer and the updates run (roll-outs, BRP, recombination and evaluation stay on the CPU)")
     add_run_dir_args(p)
     p.add_argument("--play", metavar="RUN_DIR", help="run RUN_DIR's center policy without noise and print its returns")
     p.add_argument("--episodes", type=int, default=10, help="episodes for --play")
@@ -75,7 +75,7 @@ def parse_args(argv=None):
     args = resume_args(build_parser, sys.argv[1:] if argv is None else list(argv))
     check_args(args, at_least_1=("n_offspring", "total_steps", "warmup_steps", "eval_every", "eval_episodes",
                                  "batch_size", "buffer_size", "brp_states", "episodes", "video_steps"),
-               non_negative=("brp_max_delta", "btt_max_delta", "alpha", "expl_noise", "policy_noise", "noise_clip"),
+               non_negative=("seed", "brp_max_delta", "btt_max_delta", "alpha", "expl_noise", "policy_noise", "noise_clip"),
                positive=("sigma", "lr"), optional_at_least_1=("threads", "max_episode_steps"))
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError(f"{args.resume} was made with --device cuda and torch sees no CUDA device here; resume it "

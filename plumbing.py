@@ -58,10 +58,11 @@ def cli(script, fn, *args):
 
 
 class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """argparse's, less the "(default: None)" of options that are off unless given."""
+    """argparse's, less the "(default: None)" or "(default: False)" of options that are off unless given."""
 
     def _get_help_string(self, action):
-        return action.help if action.default is None else super()._get_help_string(action)
+        off = action.default is None or action.default is False  # not 0: --seed's default is shown
+        return action.help if off else super()._get_help_string(action)
 
 
 def parser(script, description):

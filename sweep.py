@@ -35,7 +35,8 @@ def build_parser():
     p.add_argument("--seeds", required=True, help="a range such as 0-9, or a list such as 0,3,7")
     p.add_argument("--algos", required=True, help=f"comma-separated, of {', '.join(ALGOS)}")
     p.add_argument("--out", required=True, help="the sweep's folder: one run folder per job, results.md")
-    p.add_argument("--cluster", choices=["local", "slurm"], default="local")
+    p.add_argument("--cluster", choices=["local", "slurm"], default="local",
+                   help="run the jobs here, or submit them to SLURM")
     p.add_argument("--parallel", type=int, default=1, help="jobs at a time (local), array parallelism (slurm)")
     p.add_argument("--partition", default=None, help="SLURM partition")
     p.add_argument("--time-min", type=int, default=24 * 60, help="SLURM time limit per job, minutes")

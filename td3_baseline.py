@@ -22,14 +22,14 @@ from td3 import TD3, ReplayBuffer
 def build_parser():
     p = parser("td3_baseline.py", "TD3 baseline (Fujimoto et al. 2018, published defaults)")
     p.add_argument("--env", default="HalfCheetah-v4", help="gymnasium env id with a bounded Box action space")
-    p.add_argument("--seed", type=int, default=0, help="seeds torch, numpy and the env")
+    p.add_argument("--seed", type=int, default=0, help="every random stream (torch generators, env resets) derives from it")
     p.add_argument("--total-steps", type=int, default=1_000_000, help="env steps, random start steps included")
     p.add_argument("--start-steps", type=int, default=25_000, help="uniformly random steps before training")
     p.add_argument("--eval-every", type=int, default=5_000, help="evaluate every this many env steps (Fujimoto's eval_freq)")
     p.add_argument("--eval-episodes", type=int, default=10, help="noise-free episodes per evaluation")
     add_noise_args(p, "times max_action (half the action range), as Fujimoto's")
     p.add_argument("--batch-size", type=int, default=256, help="minibatch per update")
-    p.add_argument("--hidden", type=positive_ints, default=(256, 256), help="actor and critic layer sizes")
+    p.add_argument("--hidden", type=positive_ints, default="256,256", help="actor and critic layer sizes")
     p.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate, actor and critics")
     p.add_argument("--policy-delay", type=int, default=2, help="critic updates per actor and target update")
     p.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
@@ -43,7 +43,7 @@ def parse_args(argv=None):
     args = resume_args(build_parser, sys.argv[1:] if argv is None else list(argv))
     check_args(args, at_least_1=("total_steps", "start_steps", "eval_every", "eval_episodes", "batch_size",
                                  "policy_delay"),
-               non_negative=("expl_noise", "policy_noise", "noise_clip"), positive=("lr",),
+               non_negative=("seed", "expl_noise", "policy_noise", "noise_clip"), positive=("lr",),
                optional_at_least_1=("threads", "max_episode_steps"))
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError(f"{args.resume} was made with --device cuda and torch sees no CUDA device here; resume it "

@@ -11,6 +11,7 @@ and that each of them copies out alone.
 End to end (bel.py, td3_baseline.py, plot.py, bench.py): run files, reproducibility, progress, Ctrl-C,
 checkpoints and exact resume, bad input.
 """
+import argparse
 import copy
 import csv
 import errno
@@ -1301,22 +1302,26 @@ def test_noise_conventions_on_bounds_not_one(script, tmp_path):
 
 def test_td3_evaluates_every_5000_steps_by_default():
     """td3.py's default evaluation interval is Fujimoto's eval_freq, 5e3."""
-    help_text = td3_baseline.build_parser().format_help()
-    assert re.search(r"\n  --eval-every EVAL_EVERY.*?\(default: (\d+)\)", help_text, re.S).group(1) == "5000"
+    help_text = " ".join(td3_baseline.build_parser().format_help().split())
+    assert re.search(r"--eval-every EVAL_EVERY .*?\(default: (\d+)\)", help_text.split("options:")[1]).group(1) == "5000"
 
 
-@pytest.mark.parametrize("script", ["bel", "td3_baseline"])
+@pytest.mark.parametrize("script", ["bel", "td3_baseline", "sweep"])
 def test_help_shows_every_default(script):
-    """--help gives each option that has a default with it, and no "(default: None)" for options
-    that are off unless given."""
-    import argparse
-    p = {"bel": bel, "td3_baseline": td3_baseline}[script].build_parser()
+    """--help gives each option that has a default with it, in the form one types it, and no
+    "(default: None)" or "(default: False)" for options that are off unless given."""
+    import sweep
+    p = {"bel": bel, "td3_baseline": td3_baseline, "sweep": sweep}[script].build_parser()
     sections = {s.split()[0]: " ".join(s.split()) for s in re.split(r"\n  (?=-)", p.format_help())[1:]}
-    assert not any("(default: None)" in s for s in sections.values())
-    shown = [a for a in p._actions if a.option_strings and all(a.default is not x for x in (None, False, argparse.SUPPRESS))]
-    assert len(shown) >= 10
+    assert not any("(default: None)" in s or "(default: False)" in s for s in sections.values())
+    shown = [a for a in p._actions if a.option_strings and a.required is False
+             and all(a.default is not x for x in (None, False, argparse.SUPPRESS))]
+    assert len(shown) >= 5
     for a in shown:
-        assert f"(default: {a.default})" in sections[a.option_strings[0]], sections[a.option_strings[0]]
+        typed = a.default if isinstance(a.default, str) else str(a.default)
+        assert f"(default: {typed})" in sections[a.option_strings[0]], sections[a.option_strings[0]]
+    if script != "sweep":
+        assert "(default: 256,256)" in sections["--hidden"]
 
 
 def test_same_seed_same_run(first_run, tmp_path):
@@ -1352,6 +1357,7 @@ def test_set_threads_flushes_subnormals_on_every_thread(setup, flushed):
     (["--sigma", "-0.1"], "--sigma"),
     (["--hidden", "256,abc"], "--hidden"),
     (["--threads", "0"], "--threads"),
+    (["--seed", "-1"], "--seed must be >= 0"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     """Bad input: one line on stderr that names the problem, exit code 2, no run folder."""
@@ -1360,6 +1366,14 @@ def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0] and err[0].startswith("bel.py: error:")
+    assert not os.listdir(tmp_path)
+
+
+def test_td3_baseline_negative_seed_is_one_line_and_exit_2(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        td3_baseline.main(["--seed", "-1", "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and err == ["td3_baseline.py: error: --seed must be >= 0, got -1"]
     assert not os.listdir(tmp_path)
 
 
