@@ -1461,7 +1461,8 @@ def test_the_smoke_command_prints_no_library_warnings(tmp_path):
              "--threads", "1", "--out", str(tmp_path)]
     proc = subprocess.run([sys.executable, "bel.py", *smoke], cwd=HERE, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
-    assert all(line.startswith(("bel on", "steps ", "done in")) for line in proc.stdout.splitlines())
+    # "  gen" lines are the progress lines a slow (busy) machine prints within an iteration
+    assert all(line.startswith(("bel on", "steps ", "  gen ", "done in")) for line in proc.stdout.splitlines())
     others = ("import warnings, mujoco, numpy as np, plumbing; plumbing.quiet_known_warnings(); "
               "warnings.warn('another', DeprecationWarning); "
               "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><joint type=\"slide\"/>"
