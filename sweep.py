@@ -26,7 +26,7 @@ ALGOS = {"bel": ("bel", []), "td3-ensemble": ("bel", ["--ensemble"]), "td3": ("t
          "bel-no-brp": ("bel", ["--brp-max-delta", "0"]), "bel-no-btt": ("bel", ["--alpha", "0"]),
          "bel-distill": ("bel", ["--recombine", "distill"])}
 LOCAL_TIMEOUT_MIN = 30 * 24 * 60  # a local job runs until it is done
-GRID_OPTIONS = {"--env", "--seed", "--out", "--run-dir", "--resume", "--play", "--ensemble"}
+GRID_OPTIONS = {"--env", "--seed", "--run-dir", "--resume", "--play", "--ensemble"}
 
 
 def build_parser():
