@@ -25,13 +25,13 @@ import time
 import numpy as np
 import torch
 
-from brp import brp, divergence, stratified_targets
+from brp import STEPS, brp, divergence, rare_units, sensitivity, step_stats, stratified_targets
 from btt import btt_loss
 from plumbing import (Run, RunError, UsageError, add_noise_args, add_run_dir_args, check_args, cli, env_rng,
                       load_config, make_env, parser, positive_ints, quiet_known_warnings, random_action, resume_args,
                       rollout, set_threads, stream_seeds)
 from recombine import distill, recombine
-from td3 import TD3, Actor, ReplayBuffer, transition_rows
+from td3 import TD3, Actor, ReplayBuffer, linears, transition_rows
 
 
 def build_parser():
@@ -41,6 +41,9 @@ def build_parser():
     p.add_argument("--total-steps", type=int, default=1_000_000, help="env steps of all offspring, warm-up included")
     p.add_argument("--n-offspring", type=int, default=5, help="population size lambda")
     p.add_argument("--brp-max-delta", type=float, default=0.1, help="Delta_max of BRP targets; 0: no BRP")
+    p.add_argument("--brp-step", choices=STEPS, default="authors",
+                   help="eq. 6's step: delta / (25.6 Sens + 1) as the authors' code, SM-G-SUM's floor max(Sens, 0.01), "
+                        "or delta / Sens as printed (unbounded; brp.py)")
     p.add_argument("--btt-max-delta", type=float, default=1.0, help="Delta_max of BTT targets")
     p.add_argument("--alpha", type=float, default=1.0, help="weight of the BTT term in eq. 8; 0: no BTT")
     p.add_argument("--sigma", type=float, default=0.1, help="sigma_BTT of eq. 8")
@@ -98,7 +101,7 @@ class Population:
         threads = args.threads or os.cpu_count() or 1
         set_threads(threads)
         seeds = stream_seeds(args.seed, n)
-        init_seed, train_seed, warmup_seed, eval_seed, main_seed = seeds[2 * n:]
+        init_seed, train_seed, warmup_seed, eval_seed, main_seed, heldout_seed = seeds[2 * n:]
         self.warmup_env, self.eval_env = make_env(args.env, args.max_episode_steps), make_env(args.env, args.max_episode_steps)
         self.warmup_env.reset(seed=warmup_seed)
         self.eval_env.reset(seed=eval_seed)
@@ -113,6 +116,8 @@ class Population:
         self.noise_gens = [torch.Generator().manual_seed(seeds[2 * i]) for i in range(n)]  # exploration
         self.train_gen = torch.Generator(args.device).manual_seed(train_seed)  # minibatches, target noise
         self.main_gen = torch.Generator().manual_seed(main_seed)  # warm-up actions, BRP, BTT targets, distillation
+        # The diagnostics' held-out states have their own stream, so that logging them changes no run.
+        self.heldout_gen = torch.Generator().manual_seed(heldout_seed)
         obs_dim, act_dim = self.eval_env.observation_space.shape[0], space.shape[0]
         self.episode_limit = self.eval_env.spec.max_episode_steps
         self.buffer = ReplayBuffer(obs_dim, act_dim, min(args.buffer_size, args.total_steps), args.device)
@@ -123,7 +128,7 @@ class Population:
                            tau=args.tau, policy_noise=args.policy_noise, noise_clip=args.noise_clip,
                            batch_size=args.batch_size, device=args.device)
         self.lengths, self.since_tell = [], 0
-        self.btt_targets, self.brp_targets, self.brp_divergences = [None] * n, [None] * n, [None] * n
+        self.btt_targets, self.brp_targets, self.brp_stats = [None] * n, [None] * n, [{}] * n
         if self.run.state is not None:
             self.load(self.run.state)
         verb = f"resuming at {self.run.env_steps} env steps" if args.resume else "starting"
@@ -172,27 +177,39 @@ class Population:
         self.run.env_steps += sum(self.lengths)
         return returns
 
-    def states(self, k):
+    def states(self, k, generator=None):
         """k buffer states, uniformly, on the CPU (for BRP, the divergences and distillation)."""
-        return self.buffer.sample(k, self.main_gen)[0].cpu()
+        return self.buffer.sample(k, generator or self.main_gen)[0].cpu()
 
     def log_generation(self, offspring, returns, states):
-        """population.csv: each offspring's targets, divergences (eq. 7) and fitness."""
+        """population.csv: each offspring's targets, divergences (eq. 7), BRP's step and fitness."""
         with torch.no_grad():
             trained = [divergence(a(states), self.center(states)).item() for a in offspring]
         for i in range(len(offspring)):
             self.run.pop_log.write(generation=self.run.generation, offspring=i, brp_target=self.brp_targets[i],
-                                   brp_divergence=self.brp_divergences[i], btt_target=self.btt_targets[i],
+                                   btt_target=self.btt_targets[i], **self.brp_stats[i],
                                    trained_divergence=trained[i] if self.run.generation > 0 else None,
                                    **{"return": returns[i]})
 
-    def next_generation(self, children, brp_targets, btt_targets, states):
-        """BRP's children become the learners' actors (each with a fresh Adam), with their targets."""
+    def next_generation(self, children, brp_targets, btt_targets, states, sens):
+        """BRP's children become the learners' actors (each with a fresh Adam), with their targets.
+        generations.csv gets the new center's largest |w| per layer and its share of rare units, and
+        each child's step is measured: its divergence on the search states and on held-out ones, its
+        largest entry and its share on the least sensitive parameters (brp.step_stats)."""
         if not all(torch.isfinite(p).all() for c in children for p in c.parameters()):
             raise RunError(f"generation {self.run.generation}: the new center or its BRP offspring have "
                            "non-finite parameters; stopped, the last good checkpoint stays")
+        heldout = self.states(HELDOUT_STATES, self.heldout_gen)
         with torch.no_grad():
-            self.brp_divergences = [divergence(c(states), self.center(states)).item() for c in children]
+            on_states, on_heldout = self.center(states), self.center(heldout)
+            self.brp_stats = [{"brp_divergence": divergence(c(states), on_states).item(),
+                               "brp_divergence_heldout": divergence(c(heldout), on_heldout).item(),
+                               **({"brp_" + k: v for k, v in step_stats(self.center, c, sens).items()}
+                                  if sens is not None else {})} for c in children]
+        max_w = {f"center_max_w{k}": layer.weight.abs().max().item()
+                 for k, layer in enumerate(linears(self.center), 1)}
+        self.run.gen_log.write(generation=self.run.generation + 1, env_steps=self.run.env_steps, **max_w,
+                               center_rare_units=rare_units(self.center, states))
         self.learner.set_actors(children)
         self.brp_targets, self.btt_targets = brp_targets, btt_targets
         self.run.generation += 1
@@ -208,12 +225,15 @@ class Population:
             self.checkpoint()
         run.line(f"gen {run.generation} | best fitness {max(returns):.1f} | eval {run.last_eval:.1f} | ")
 
+    def generators(self):
+        return [self.train_gen, self.main_gen, *self.noise_gens, self.heldout_gen]
+
     def checkpoint(self):
         b = self.buffer
         self.run.save_checkpoint({
             "center": self.center.state_dict(), "learner": self.learner.state_dict(),
             "buffer": {"data": b.data[:b.size].clone(), "size": b.size, "ptr": b.ptr},
-            "generators": [g.get_state() for g in [self.train_gen, self.main_gen, *self.noise_gens]],
+            "generators": [g.get_state() for g in self.generators()],
             "env_rngs": [env_rng(env).state for env in [self.eval_env, *self.envs]],
             "generation": {k: getattr(self, k) for k in GENERATION_STATE}})
 
@@ -223,7 +243,7 @@ class Population:
         b = state["buffer"]
         self.buffer.data[:b["size"]] = b["data"]
         self.buffer.size, self.buffer.ptr = b["size"], b["ptr"]
-        for gen, s in zip([self.train_gen, self.main_gen, *self.noise_gens], state["generators"]):
+        for gen, s in zip(self.generators(), state["generators"]):
             gen.set_state(s)
         for env, s in zip([self.eval_env, *self.envs], state["env_rngs"]):
             env_rng(env).state = s
@@ -231,7 +251,8 @@ class Population:
             setattr(self, k, v)
 
 
-GENERATION_STATE = ("lengths", "since_tell", "btt_targets", "brp_targets", "brp_divergences")
+GENERATION_STATE = ("lengths", "since_tell", "btt_targets", "brp_targets", "brp_stats")
+HELDOUT_STATES = 2000  # buffer states, apart from BRP's search states, on which its divergence is checked
 
 
 def check_finite(generation, stats, actors, returns=None):
@@ -274,12 +295,14 @@ def train(args):
                     pop.center = distill(pop.center, offspring, returns, pop.states(10_000), generator=pop.main_gen)
                 # Ask: BRP (Algorithm 1) perturbs the center into lambda actors at target divergences,
                 # and BTT draws the divergence that each is then trained toward.
+                sens = sensitivity(pop.center, states) if args.brp_max_delta > 0 else None  # eq. 5
                 try:
-                    children, brp_targets = brp(pop.center, states, n, args.brp_max_delta, generator=pop.main_gen)
+                    children, brp_targets = brp(pop.center, states, n, args.brp_max_delta, generator=pop.main_gen,
+                                                step=args.brp_step, sens=sens)
                 except RuntimeError as e:  # a non-finite center: the run cannot go on
                     raise RunError(f"generation {run.generation}: {e}") from None
                 btt_targets = stratified_targets(n, args.btt_max_delta, pop.main_gen)
-                pop.next_generation(children, brp_targets, btt_targets, states)
+                pop.next_generation(children, brp_targets, btt_targets, states, sens)
             pop.end_iteration(returns)  # evaluation, checkpoint and the iteration's line
         if run.stopping and run.checkpointed != run.env_steps:  # Ctrl-C came between two iterations
             pop.checkpoint()

@@ -2,6 +2,7 @@
 
     python bench.py           the table for the README (about eight minutes on 2 cores)
     python bench.py --quick   the same table at small sizes, in seconds (for the tests)
+    python bench.py --brp [CENTER_DIR ...]   eq. 6's three step forms on saved centers, no training
 
 1. one TD3 update, ours (td3.py, one member) against a plain Fujimoto-style reference written
    below, one thread
@@ -32,7 +33,7 @@ from torch import nn
 
 import bel
 import plumbing
-from brp import brp, divergence
+from brp import STEPS, brp, divergence, perturb, sensitivity, step_stats
 from btt import btt_loss
 from td3 import TD3, Actor, ReplayBuffer, transition_rows
 
@@ -286,6 +287,96 @@ def bench_side_by_side(rows, hidden, batch, n_updates, n=5):
     return total
 
 
+BRP_CENTERS = ["results/halfcheetah-64-1m/HalfCheetah-v4__td3-ensemble__seed0",
+               "results/walker2d-64-1m/Walker2d-v4__bel-no-brp__seed0",
+               "results/halfcheetah-256-1m/HalfCheetah-v4__td3__seed0"]
+
+
+def authors_divergence(actions_a, actions_b):
+    """The authors' code's divergence: the mean over states of the per-state norm, over sqrt(N)."""
+    return (actions_a - actions_b).norm(dim=-1).mean(-1) / actions_a.shape[-1] ** 0.5
+
+
+def top_share(actions_a, actions_b, share=0.01):
+    """The share of the squared action change carried by the `share` of states that change most."""
+    per_state = ((actions_a - actions_b) ** 2).sum(-1).sort(descending=True).values
+    return (per_state[:max(1, round(share * len(per_state)))].sum() / per_state.sum()).item()
+
+
+def own_states(run_dir, actor, n, seed=0):
+    """n states of the actor's own roll-outs with the runs' exploration noise (0.1), shuffled."""
+    cfg = plumbing.load_config(run_dir)
+    env, gen = plumbing.make_env(cfg["env"]), torch.Generator().manual_seed(seed)
+    env.reset(seed=seed)
+    rows = []
+    while sum(len(r) for r in rows) < n:
+        rows.append(plumbing.rollout(env, actor, 0.1, gen)[2])
+    states = torch.cat(rows)[:, :cfg["obs_dim"]]
+    return states[torch.randperm(len(states), generator=gen)[:n]]
+
+
+def brp_steps(run_dirs, targets=(0.05, 0.1), draws=5, search=256, heldout=2000):
+    """--brp: one perturbation of saved centers per step form, target and draw, with BRP's search
+    on `search` states of the actor's own noisy roll-outs and the outcome measured on `heldout`
+    others. Rows: the largest step, the share of ||step||^2 on the 1% least sensitive parameters,
+    the divergence (eq. 7) on the search and the held-out states, and the share of the squared
+    action change on the 1% of held-out states that change most; then eq. 7 against the authors'
+    divergence as the search's metric, with the default step."""
+    plumbing.set_threads(1)
+    print(f"\nmachine: {cpu_model()}; {search} search states and {heldout} held-out states of each actor's own "
+          f"noisy roll-outs; mean (max) over {draws} draws per row\n")
+    print("| actor | step | target | largest step | share on least sensitive 1% | d search | d held-out | "
+          "top 1% held-out states |\n|---|---|---|---|---|---|---|---|")
+    concentration = []
+    for run_dir in run_dirs:
+        cfg = plumbing.load_config(run_dir)
+        actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
+        actor.load_state_dict(torch.load(os.path.join(run_dir, "center.pt"), map_location="cpu"))
+        states = own_states(run_dir, actor, search + heldout)
+        s, h = states[:search], states[search:]
+        sens = sensitivity(actor, s)
+        with torch.no_grad():
+            on_s, on_h = actor(s), actor(h)
+        name = f"{os.path.basename(run_dir)} ({cfg['hidden'][0]}-{cfg['hidden'][1]}, max abs w " \
+               f"{max(p.abs().max().item() for p in actor.parameters()):.3g})"
+        for step in STEPS:
+            for target in targets:
+                rows, failed = [], 0
+                for k in range(draws):
+                    gen = torch.Generator().manual_seed(k)
+                    try:
+                        child = perturb(actor, s, target, sens, generator=gen, step=step)
+                    except RuntimeError:
+                        failed += 1
+                        continue
+                    with torch.no_grad():
+                        c_s, c_h = child(s), child(h)
+                    rows.append([*step_stats(actor, child, sens).values(), divergence(c_s, on_s).item(),
+                                 divergence(c_h, on_h).item(), top_share(c_h, on_h)])
+                if not rows:
+                    print(f"| {name} | {step} | {target} | no draw reached the target | | | | |")
+                    continue
+                m, top = np.mean(rows, 0), np.max(rows, 0)
+                cells = " | ".join(f"{a:.3g} ({b:.3g})" for a, b in zip(m, top))
+                note = f" ({failed} of {draws} draws did not reach it)" if failed else ""
+                print(f"| {name} | {step} | {target}{note} | {cells} |", flush=True)
+        for metric in (divergence, authors_divergence):
+            for target in targets:
+                tops = []
+                for k in range(draws):
+                    child = perturb(actor, s, target, sens, generator=torch.Generator().manual_seed(k), metric=metric)
+                    with torch.no_grad():
+                        c_s, c_h = child(s), child(h)
+                    tops.append([top_share(c_s, on_s), top_share(c_h, on_h), divergence(c_h, on_h).item()])
+                concentration.append((name, metric, target, np.mean(tops, 0)))
+    print("\nThe search's metric, default step: the share of the squared action change on the 1% of states that "
+          "change most\n\n| actor | metric | target | top 1% search states | top 1% held-out states | "
+          "d held-out (eq. 7) |\n|---|---|---|---|---|---|")
+    for name, metric, target, (top_s, top_h, d_h) in concentration:
+        label = "eq. 7" if metric is divergence else "authors' (mean of per-state norms)"
+        print(f"| {name} | {label} | {target} | {top_s:.3f} | {top_h:.3f} | {d_h:.3g} |")
+
+
 def scaling(quick):
     """--scaling: how the population update (lambda = 5, batch 256, eq. 8) scales with torch's threads
     at 256-256 and 64-64, against one 1-thread process per core side by side; the GPU rows where CUDA exists."""
@@ -331,11 +422,15 @@ def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="small sizes and few repeats, in seconds")
     p.add_argument("--scaling", action="store_true", help="only the thread scaling of the population update")
+    p.add_argument("--brp", nargs="*", metavar="RUN_DIR",
+                   help=f"only eq. 6's step forms on the center.pt of these runs (default: {', '.join(BRP_CENTERS)})")
     args = p.parse_args()
     quick = args.quick
     plumbing.quiet_known_warnings()
     if args.scaling:
         return scaling(quick)
+    if args.brp is not None:
+        return plumbing.cli("bench.py", brp_steps, args.brp or BRP_CENTERS)
     plumbing.set_threads(1)  # as bel.py does: subnormals flushed to zero before torch starts its threads
     hidden, batch = ((64, 64), 64) if quick else ((256, 256), 256)
     sizes = [(64, 64)] if quick else [(256, 256), (64, 64)]

@@ -2,8 +2,19 @@
 
 sensitivity  eq. 5   how strongly each parameter moves the actions, from exact per-sample gradients
 divergence   eq. 7   behaviour distance between two policies on a batch of states
+step_scale   eq. 6     the per-parameter factor of the random step: 1 / Sens, or a bounded form
 perturb      Algorithm 1, lines 4-13   one offspring at a target divergence, via eq. 6
 brp          Algorithm 1               lambda offspring of a center policy
+step_stats, rare_units                 diagnostics: how a step is spread, units that seldom fire
+
+Eq. 6 taken literally (delta / Sens) is unbounded: a parameter that barely moves the actions on
+the search states takes a huge step. On trained actors (HalfCheetah and Walker2d 64-64, HalfCheetah
+256-256), one literal perturbation to targets 0.05-0.1 puts 100% of ||theta~ - theta||^2 on the 1%
+least sensitive parameters, with single steps of 3 to 535; those parameters act on rare states the
+critic's gradient seldom sees, recombination carries them into the center, and over 1M env steps
+its weights reach 1e3-3e5. The default step is therefore the authors' code's, delta / (25.6 Sens + 1)
+(their Sens is 25.6 x eq. 5; the + 1 caps the step where Sens is tiny), which on the same actors
+takes steps below 1 and meets the target on held-out states too (bench.py --brp, README).
 
 Works on any `nn.Module` that is an MLP of `nn.Linear` layers and elementwise activations
 (each sample's output depends on that sample alone).
@@ -68,21 +79,43 @@ def divergence(actions_a: torch.Tensor, actions_b: torch.Tensor) -> torch.Tensor
     return torch.linalg.vector_norm(diff, dim=(-2, -1)) / math.sqrt(diff.shape[-2] * diff.shape[-1])
 
 
+STEPS = ("authors", "floor", "literal")
+AUTHORS_SCALE = 25.6  # the authors' Sens is 25.6 x eq. 5 (0.1 x their 256 states, from a mean-loss rescaling)
+
+
+def step_scale(sens: torch.Tensor, step: str = "authors") -> torch.Tensor:
+    """Eq. 6's 1 / Sens, per parameter, in one of three forms (the offspring is theta + r z * scale).
+
+    authors  1 / (25.6 Sens + 1), the authors' code: the step of an insensitive parameter is capped
+    floor    1 / max(Sens, 0.01), and 1 where Sens = 0: SM-G-SUM's floor in PDERL's safe mutation
+    literal  1 / Sens, eq. 6 as printed (0 where Sens = 0, which cannot move the actions anyway)
+    """
+    if step == "authors":
+        return 1 / (AUTHORS_SCALE * sens + 1)
+    if step == "floor":
+        return torch.where(sens > 0, 1 / sens.clamp(min=0.01), torch.ones_like(sens))
+    if step == "literal":
+        return torch.where(sens > 0, 1 / sens, torch.zeros_like(sens))
+    raise ValueError(f"step must be one of {', '.join(STEPS)}, got {step!r}")
+
+
 def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.Tensor = None, *,
             eps: float = 5e-3, generator: torch.Generator = None, max_evals: int = 200,
-            directions: int = 5) -> nn.Module:
-    """Algorithm 1, lines 4-13: one offspring theta + r * z / Sens (eq. 6) with |d - target| <= eps.
+            directions: int = 5, step: str = "authors", metric=divergence) -> nn.Module:
+    """Algorithm 1, lines 4-13: one offspring theta + r * z * step_scale(Sens) (eq. 6) with
+    |metric - target| <= eps on `states`; `metric` is eq. 7 unless another is given.
 
     delta = r * z, z ~ N(0, I); only the scale r is searched. The authors' fixed-ratio search
     (r *= 1/beta or beta) can jump over the band, so we bracket the target between two scales and
-    bisect: d(r) is continuous with d(0) = 0, so the bracket always holds a solution. Parameters
-    with zero sensitivity do not move the actions on `states`; they stay unperturbed rather than
-    take an infinite step. Along z / Sens, a parameter of tiny sensitivity takes a huge step, and
-    d(r) can then be too steep for float32 to resolve the band: after `max_evals` forward passes
-    a new z is drawn (line 4 again), up to `directions` of them; then RuntimeError.
+    bisect: d(r) is continuous with d(0) = 0, so the bracket always holds a solution. With the
+    literal step a parameter of tiny sensitivity takes a huge step, and d(r) can then be too steep
+    for float32 to resolve the band: after `max_evals` forward passes a new z is drawn (line 4
+    again), up to `directions` of them; then RuntimeError.
     """
     if target < 0 or eps <= 0:
         raise ValueError(f"perturb needs target >= 0 and eps > 0, got target={target}, eps={eps}")
+    if step not in STEPS:
+        raise ValueError(f"step must be one of {', '.join(STEPS)}, got {step!r}")
     child = copy.deepcopy(actor)
     if target <= eps:
         return child  # d(0) = 0 is already within the band
@@ -95,7 +128,7 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
     def d(direction, r):
         with torch.no_grad():
             vector_to_parameters(theta + r * direction, child.parameters())
-            return divergence(child(states), center_actions).item()
+            return metric(child(states), center_actions).item()
 
     def search(direction):
         """The divergence at the last scale tried: within the band, or the budget ran out."""
@@ -126,9 +159,10 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
             dr, evals = d(direction, r), evals + 1
         return dr
 
+    scale = step_scale(sens, step)
     for _ in range(directions):
         z = torch.randn(theta.shape, generator=generator, dtype=theta.dtype).to(theta.device)
-        dr = search(torch.where(sens > 0, z / sens, torch.zeros_like(z)))
+        dr = search(z * scale)
         if abs(dr - target) <= eps:
             return child
     raise RuntimeError(f"BRP could not reach divergence {target:.4g} +- {eps:.1g} along {directions} random "
@@ -150,12 +184,42 @@ def stratified_targets(n: int, max_delta: float, generator: torch.Generator = No
     return targets[torch.randperm(n, generator=generator)].tolist()
 
 
-def brp(center: nn.Module, states: torch.Tensor, n: int, max_delta: float, *,
-        eps: float = 5e-3, generator: torch.Generator = None) -> tuple:
-    """Algorithm 1: n offspring of `center` and their target divergences in [0, max_delta]."""
+def brp(center: nn.Module, states: torch.Tensor, n: int, max_delta: float, *, eps: float = 5e-3,
+        generator: torch.Generator = None, step: str = "authors", sens: torch.Tensor = None) -> tuple:
+    """Algorithm 1: n offspring of `center` and their target divergences in [0, max_delta].
+    `sens`: eq. 5 of `center` on `states`, where the caller has it already."""
     if max_delta < 0:
         raise ValueError(f"max_delta must be >= 0, got {max_delta}")
     targets = stratified_targets(n, max_delta, generator)
-    sens = sensitivity(center, states) if max_delta > 0 else None  # line 2, once for all offspring
-    offspring = [perturb(center, states, t, sens, eps=eps, generator=generator) for t in targets]
+    if sens is None and max_delta > 0:
+        sens = sensitivity(center, states)  # line 2, once for all offspring
+    offspring = [perturb(center, states, t, sens, eps=eps, generator=generator, step=step) for t in targets]
     return offspring, targets
+
+
+def step_stats(center: nn.Module, child: nn.Module, sens: torch.Tensor, share: float = 0.01) -> dict:
+    """How an offspring's step theta~ - theta is spread: its largest |entry| (max_step), and the
+    share of ||theta~ - theta||^2 on the `share` of parameters with nonzero Sens that have the least
+    (low_sens_share; about `share` for a step that ignores Sens, 1 where eq. 6's literal step piles up)."""
+    step = parameters_to_vector(child.parameters()).detach() - parameters_to_vector(center.parameters()).detach()
+    sq, nonzero = step ** 2, sens > 0
+    k = max(1, int(share * nonzero.sum().item()))
+    least = sq[nonzero][sens[nonzero].argsort()[:k]]
+    total = sq.sum().item()
+    return {"max_step": step.abs().max().item(), "low_sens_share": least.sum().item() / total if total > 0 else float("nan")}
+
+
+def rare_units(actor: nn.Module, states: torch.Tensor, share: float = 0.01) -> float:
+    """The share of hidden units (pre-activations of every nn.Linear but the last) that are
+    positive, i.e. fire through a ReLU, on fewer than `share` of `states`."""
+    layers = [m for m in actor.modules() if isinstance(m, nn.Linear)][:-1]
+    fired = []
+    hooks = [m.register_forward_hook(lambda m, args, out: fired.append((out > 0).float().mean(0))) for m in layers]
+    try:
+        with torch.no_grad():
+            actor(states)
+    finally:
+        for h in hooks:
+            h.remove()
+    rates = torch.cat(fired)
+    return (rates < share).float().mean().item()

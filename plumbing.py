@@ -169,9 +169,10 @@ def quiet_known_warnings():
 
 def stream_seeds(seed, n_offspring):
     """Independent 32-bit seeds from one run seed: 2 per offspring (exploration noise, env resets),
-    then 5 more (network init, minibatches and target noise, warm-up env, evaluation env, and the
-    main stream: warm-up actions, BRP, BTT targets, distillation)."""
-    return [int(s) for s in np.random.SeedSequence(seed).generate_state(2 * n_offspring + 5)]
+    then 6 more (network init, minibatches and target noise, warm-up env, evaluation env, the main
+    stream: warm-up actions, BRP, BTT targets, distillation; and the diagnostics' held-out states).
+    SeedSequence's words come in a fixed order, so a seed added last leaves the others unchanged."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(2 * n_offspring + 6)]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -376,8 +377,13 @@ class CsvLog:
 
 
 EVAL_HEADER = ["steps", "generation", "updates", "wall_time", "update_time", "return_mean", "return_std"]
-POPULATION_HEADER = ["generation", "offspring", "brp_target", "brp_divergence", "btt_target",
-                     "trained_divergence", "return"]
+POPULATION_HEADER = ["generation", "offspring", "brp_target", "brp_divergence", "brp_divergence_heldout",
+                     "brp_max_step", "brp_low_sens_share", "btt_target", "trained_divergence", "return"]
+
+
+def generations_header(n_layers):
+    """generations.csv: the center made at each generation, its largest |w| per layer and its rare units."""
+    return ["generation", "env_steps", *[f"center_max_w{k}" for k in range(1, n_layers + 1)], "center_rare_units"]
 CHECKPOINT_FORMAT = 2  # 2: one batched learner for the population (1: one learner per offspring)
 PROGRESS_SECONDS = 30  # a progress line at least this often while an iteration trains
 
@@ -408,8 +414,8 @@ class RecentRate:
 class Run:
     """One training run's folder and bookkeeping, for bel.py and td3_baseline.py alike.
 
-    Files: config.json, eval.csv, population.csv (with `population=True`), center.pt (the
-    evaluated actor) and checkpoint.pt. Counters: env steps, generation, updates, time in updates,
+    Files: config.json, eval.csv, population.csv and generations.csv (with `population=True`),
+    center.pt (the evaluated actor) and checkpoint.pt. Counters: env steps, generation, updates, time in updates,
     the last evaluation. Console: a line per iteration and, while one trains, a progress line at
     least every PROGRESS_SECONDS. Ctrl-C: `stopping` turns true, a second Ctrl-C quits at once.
     With args.resume the folder, counters and logs continue from the checkpoint (`self.state`).
@@ -439,6 +445,8 @@ class Run:
                                keep=(lambda r: int(r["steps"]) <= steps) if args.resume else None)
         self.pop_log = CsvLog(os.path.join(self.dir, "population.csv"), POPULATION_HEADER,
                               keep=(lambda r: int(r["generation"]) < gen) if args.resume else None) if population else None
+        self.gen_log = CsvLog(os.path.join(self.dir, "generations.csv"), generations_header(len(args.hidden) + 1),
+                              keep=(lambda r: int(r["generation"]) <= gen) if args.resume else None) if population else None
         self.start = time.time() - self.wall_time
         self.rate, self.last_line = RecentRate(steps), time.monotonic()
 
@@ -559,7 +567,7 @@ class Run:
         return CtrlC()
 
     def close(self):
-        for log in (self.eval_log, self.pop_log):
+        for log in (self.eval_log, self.pop_log, self.gen_log):
             if log is not None:
                 log.close()
         if self.stopping:

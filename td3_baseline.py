@@ -62,7 +62,7 @@ def train(args):
     run = Run(args, "td3", env, "td3_baseline.py", threads_used=args.threads or torch.get_num_threads(),
               noise_in_action_units={k: v.tolist() for k, v in noise.items()})
     set_threads(args.threads or torch.get_num_threads())
-    init_seed, train_seed, env_seed, eval_seed, _ = stream_seeds(args.seed, 0)
+    init_seed, train_seed, env_seed, eval_seed = stream_seeds(args.seed, 0)[:4]
     torch.manual_seed(init_seed)
     gen = torch.Generator().manual_seed(train_seed)  # random start actions and exploration
     # minibatches and target noise: the same stream on the CPU, one on the GPU with --device cuda

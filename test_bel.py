@@ -680,8 +680,14 @@ def test_perturb_reaches_target_divergence(actor_index, name, eps_index, eps):
         assert_unchanged(actor, before)
 
 
-def test_perturb_direction_is_r_z_over_sens_and_keeps_insensitive_parameters():
-    """Eq. 6: child = theta + r z / Sens, z ~ N(0, I); parameters with sens = 0 (dead ReLU) stay put."""
+@pytest.mark.parametrize("step, scale_of", [
+    ("literal", lambda sens: [1 / x if x > 0 else 0.0 for x in sens]),
+    ("authors", lambda sens: [1 / (25.6 * x + 1) for x in sens]),
+    ("floor", lambda sens: [1 / max(x, 0.01) if x > 0 else 1.0 for x in sens])])
+def test_perturb_direction_is_r_z_times_the_step_scale(step, scale_of):
+    """Eq. 6: child = theta + r z * scale(Sens), z ~ N(0, I), one r for every parameter, with scale
+    1 / Sens as printed (parameters with sens = 0, here a dead ReLU unit's, stay put), the authors'
+    1 / (25.6 Sens + 1), or SM-G-SUM's 1 / max(Sens, 0.01) (1 at Sens = 0); scales written per entry here."""
     torch.manual_seed(5)
     actor = nn.Sequential(nn.Linear(4, 6), nn.ReLU(), nn.Linear(6, 6), nn.ReLU(), nn.Linear(6, 2)).double()
     with torch.no_grad():
@@ -699,20 +705,21 @@ def test_perturb_direction_is_r_z_over_sens_and_keeps_insensitive_parameters():
     g = torch.Generator().manual_seed(7)
     z = torch.randn(sens.shape, generator=torch.Generator().set_state(g.get_state()), dtype=torch.float64)
     theta = flat(actor)
-    child = brp.perturb(actor, states, 0.3, eps=1e-4, generator=g)
+    child = brp.perturb(actor, states, 0.3, eps=1e-4, generator=g, step=step)
     delta = flat(child) - theta
     assert torch.isfinite(delta).all()
-    assert (delta[dead] == 0).all()
-    live = sens > 0
-    assert live.sum() > len(dead)
-    scaled = delta[live] * sens[live] / z[live]  # r, the same for every live parameter
-    r = scaled.mean()
-    assert r > 0
-    torch.testing.assert_close(scaled, torch.full_like(scaled, r.item()), rtol=1e-8, atol=0)
+    scale = torch.tensor(scale_of(sens.tolist()), dtype=torch.float64)
+    moved = scale > 0
+    if step == "literal":
+        assert (delta[dead] == 0).all()
+    assert moved.sum() > len(dead)
+    r = delta[moved] / (z[moved] * scale[moved])  # the same for every moved parameter
+    assert r.mean() > 0
+    torch.testing.assert_close(r, torch.full_like(r, r.mean().item()), rtol=1e-8, atol=0)
     assert abs(eq7_numpy(actor, child, states) - 0.3) <= 1e-4
 
 
-def test_perturb_draws_a_new_direction_when_a_search_runs_out(monkeypatch):
+def test_perturb_draws_a_new_direction_when_a_search_runs_out():
     """Algorithm 1 line 4 again: a direction whose search ends outside the band within max_evals
     forward passes (here the first 20 divergences are made too large) is replaced by the next z of
     the stream, and the offspring lies along that z within eps; a budget run out along every
@@ -729,20 +736,18 @@ def test_perturb_draws_a_new_direction_when_a_search_runs_out(monkeypatch):
         calls.append(1)
         return torch.tensor(1.0) if len(calls) <= 20 else real(a, b)
 
-    monkeypatch.setattr(brp, "divergence", too_large_at_first)
-    child = brp.perturb(actor, states, 0.3, eps=1e-4, generator=g, max_evals=20)
+    child = brp.perturb(actor, states, 0.3, eps=1e-4, generator=g, max_evals=20, metric=too_large_at_first)
     assert abs(eq7_numpy(actor, child, states) - 0.3) <= 1e-4 and len(calls) > 20
-    live = sens > 0
-    scaled = ((flat(child) - flat(actor)) * sens)[live]
-    assert float(torch.corrcoef(torch.stack([scaled, z2[live]]))[0, 1]) > 0.999999
-    assert abs(float(torch.corrcoef(torch.stack([scaled, z1[live]]))[0, 1])) < 0.5
-    monkeypatch.setattr(brp, "divergence", lambda a, b: torch.tensor(1.0))
+    scaled = (flat(child) - flat(actor)) * (25.6 * sens + 1)  # r z for the default (authors') step
+    assert float(torch.corrcoef(torch.stack([scaled, z2]))[0, 1]) > 0.999999
+    assert abs(float(torch.corrcoef(torch.stack([scaled, z1]))[0, 1])) < 0.5
     g = torch.Generator().manual_seed(24)
     after = torch.Generator().set_state(g.get_state())
     for _ in range(3):
         torch.randn(sens.shape, generator=after, dtype=torch.float64)
     with pytest.raises(RuntimeError, match="could not reach divergence 0.3 .* along 3 random directions"):
-        brp.perturb(actor, states, 0.3, eps=1e-4, generator=g, max_evals=20, directions=3)
+        brp.perturb(actor, states, 0.3, eps=1e-4, generator=g, max_evals=20, directions=3,
+                    metric=lambda a, b: torch.tensor(1.0))
     assert torch.equal(g.get_state(), after.get_state())
 
 
