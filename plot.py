@@ -1,7 +1,8 @@
 """Plots and tables from run folders: learning curves (like Figure 4), final and best returns
-(like Appendix Table 1) and BTT's diversity picture (Appendix Figure 1(b)).
+(like Appendix Table 1), BTT's diversity picture (Appendix Figure 1(b)) and the center's largest
+weight against env steps (what BRP's step does to it).
 
-    python plot.py runs/* [--out results]
+    python plot.py runs/* [--out results] [--weights-also OLDER_RUNS...]
 
 Runs are grouped by env and algorithm (config.json); curves are mean +- std over seeds. The
 markdown table needs nothing beyond numpy; the PNGs need matplotlib (pip install matplotlib).
@@ -22,12 +23,16 @@ def read_csv(path):
 
 
 def label(cfg):
-    """The algorithm, with the Figure 3 ablation it runs, if any: 'bel', 'bel (no BRP)', ..."""
+    """The algorithm, with the Figure 3 ablation it runs, if any, and BRP's step where it is not the
+    default: 'bel', 'bel (no BRP)', 'bel (literal eq. 6)', ... Runs from before --brp-step took eq. 6
+    literally, so a config.json without it names the literal step."""
     algo = cfg.get("algo", "bel")
     if algo != "bel":
         return algo
-    tags = [t for t, on in (("no BRP", cfg["brp_max_delta"] == 0), ("no BTT", cfg["alpha"] == 0),
-                            ("distill", cfg["recombine"] == "distill")) if on]
+    brp = cfg["brp_max_delta"] > 0
+    step = cfg.get("brp_step", "literal")
+    tags = [t for t, on in (("no BRP", not brp), ("no BTT", cfg["alpha"] == 0), ("distill", cfg["recombine"] == "distill"),
+                            ("literal eq. 6", brp and step == "literal"), ("Sens floor", brp and step == "floor")) if on]
     return f"bel ({', '.join(tags)})" if tags else "bel"
 
 
@@ -58,14 +63,25 @@ def load_run(path):
         rows = read_csv(os.path.join(path, "eval.csv"))
     except (OSError, ValueError) as e:
         raise SystemExit(f"plot.py: error: {path} is not a complete run folder ({e})")
-    pop_path = os.path.join(path, "population.csv")
+    pop_path, gen_path = os.path.join(path, "population.csv"), os.path.join(path, "generations.csv")
     # Evaluations happen when a multiple of eval_every is crossed; label each by that multiple.
     every = cfg["eval_every"]
     steps = np.array([int(r["steps"]) // every * every for r in rows])
     return {"path": path, "env": cfg["env"], "algo": label(cfg), "seed": cfg["seed"], "code": code(cfg),
             "steps": steps, "returns": np.array([float(r["return_mean"]) for r in rows]),
             "wall_time": float(rows[-1]["wall_time"]) if rows else float("nan"),
-            "population": read_csv(pop_path) if os.path.exists(pop_path) else []}
+            "population": read_csv(pop_path) if os.path.exists(pop_path) else [],
+            "generations": read_csv(gen_path) if os.path.exists(gen_path) else [], "center": center_max_w(path)}
+
+
+def center_max_w(path):
+    """The largest |w| of the weight matrices in the run's center.pt (None without one or torch)."""
+    try:
+        import torch
+        state = torch.load(os.path.join(path, "center.pt"), map_location="cpu")
+    except (ImportError, OSError):
+        return None
+    return max(v.abs().max().item() for k, v in state.items() if k.endswith("weight"))
 
 
 def group_runs(runs):
@@ -139,10 +155,44 @@ def plot_diversity(plt, runs, path):
     return True
 
 
+def plot_center_weights(plt, runs, path):
+    """The center's largest |w| (over its layers, log scale) against env steps: per generation from
+    generations.csv, or one point from center.pt for runs written before it existed. Returns
+    whether there was anything to draw."""
+    runs = [r for r in runs if r["algo"].startswith("bel") and (r["generations"] or r["center"] is not None)]
+    if not runs:
+        return False
+    envs = sorted({r["env"] for r in runs})
+    algos = sorted({r["algo"] for r in runs})
+    colors = dict(zip(algos, plt.rcParams["axes.prop_cycle"].by_key()["color"] * len(algos)))
+    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.6), squeeze=False)
+    for ax, env in zip(axes[0], envs):
+        drawn = set()
+        for r in sorted((r for r in runs if r["env"] == env), key=lambda r: (r["algo"], r["seed"])):
+            name = None if r["algo"] in drawn else r["algo"]
+            drawn.add(r["algo"])
+            if r["generations"]:
+                steps = [int(g["env_steps"]) for g in r["generations"]]
+                largest = [max(float(v) for k, v in g.items() if k.startswith("center_max_w")) for g in r["generations"]]
+                ax.plot(steps, largest, color=colors[r["algo"]], lw=1, label=name)
+            else:
+                ax.scatter([r["steps"][-1]], [r["center"]], color=colors[r["algo"]], marker="x",
+                           label=name and f"{name}: final center.pt")
+        ax.set(title=env, xlabel="env steps (all offspring and warm-up)", ylabel="center's largest |w|", yscale="log")
+        ax.set_xlim(left=0)
+        ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return True
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="+", help="run folders written by bel.py or td3_baseline.py")
     p.add_argument("--out", default="results", help="folder for results.md and the PNGs")
+    p.add_argument("--weights-also", nargs="*", default=[], metavar="RUN_DIR",
+                   help="more runs for center_weights.png only (earlier BEL runs to compare), not in the table or curves")
     args = p.parse_args(argv)
     runs = [load_run(path) for path in args.runs]
     groups = group_runs(runs)
@@ -161,7 +211,10 @@ def main(argv=None):
         sys.exit(1)
     plot_curves(plt, groups, os.path.join(args.out, "learning_curves.png"))
     drew = plot_diversity(plt, [r for r in runs if r["algo"].startswith("bel")], os.path.join(args.out, "diversity.png"))
-    print(f"wrote {args.out}/results.md, learning_curves.png" + (", diversity.png" if drew else ""))
+    weights = plot_center_weights(plt, runs + [load_run(path) for path in args.weights_also],
+                                  os.path.join(args.out, "center_weights.png"))
+    print(f"wrote {args.out}/results.md, learning_curves.png" + (", diversity.png" if drew else "")
+          + (", center_weights.png" if weights else ""))
 
 
 if __name__ == "__main__":

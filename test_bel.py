@@ -15,6 +15,7 @@ import argparse
 import copy
 import csv
 import errno
+import functools
 import json
 import math
 import os
@@ -840,6 +841,94 @@ def test_brp_max_delta_zero_gives_copies_and_negative_raises():
         brp.brp(center, states, 4, -0.1, generator=torch.Generator().manual_seed(1))
 
 
+@functools.lru_cache
+def trained_like_case(seed):
+    """An actor like a trained one, its 256 search and 2000 held-out states, and eq. 5 from the full
+    per-sample Jacobian (torch.func, [states, actions, parameters])."""
+    actor, g = trained_like_actor(seed), torch.Generator().manual_seed(100 + seed)
+    states, heldout = torch.randn(256, 17, generator=g), torch.randn(2000, 17, generator=g)
+    params = {k: v.detach() for k, v in actor.named_parameters()}
+    jac = torch.func.vmap(torch.func.jacrev(lambda p, s: torch.func.functional_call(actor, p, (s,))),
+                          in_dims=(None, 0))(params, states)
+    per_sample = torch.cat([jac[k].flatten(2) for k, _ in actor.named_parameters()], dim=2)
+    return actor, states, heldout, (per_sample.abs().sum(0) ** 2).sum(0).sqrt()
+
+
+def trained_like_actor(seed):
+    """A 64-64 td3.Actor with what training gives (larger weights, 40 of them large) and 8 first-layer
+    units that fire on about 0.2% of states, so that their outgoing weights have tiny sensitivity."""
+    actor, g = td3_actor(seed), torch.Generator().manual_seed(seed)
+    layers = [m for m in actor.modules() if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        for m in layers:
+            m.weight.mul_(3)
+        big = torch.randint(0, layers[1].weight.numel(), (40,), generator=g)
+        layers[1].weight.view(-1)[big] = 5 * torch.randn(40, generator=g)
+        z = torch.randn(20000, 17, generator=g) @ layers[0].weight[:8].T + layers[0].bias[:8]
+        layers[0].bias[:8] -= torch.quantile(z, 0.998, dim=0)
+    return actor
+
+
+@pytest.mark.parametrize("step, bounded", [(None, True), ("literal", False)], ids=["default", "literal"])
+def test_brp_step_is_bounded_on_an_actor_like_a_trained_one(step, bounded):
+    """The default step (the authors') is bounded: on actors with large weights and units that seldom
+    fire, at targets 0.05 and 0.1, its largest entry is below twice the actor's largest |w|, eq. 7 on
+    2000 held-out states is within a factor of two of the target, and the 1% least sensitive
+    parameters (ranked by a brute-force eq. 5) carry under 20% of ||theta~ - theta||^2. Eq. 6 as
+    printed fails: nearly all of its step lies on those parameters, and some entries are huge."""
+    shares, steps = [], []
+    for seed in range(3):
+        actor, states, heldout, sens = trained_like_case(seed)
+        nonzero = torch.nonzero(sens > 0).flatten()
+        least = nonzero[sens[nonzero].argsort()[:len(nonzero) // 100]]
+        max_w = flat(actor).abs().max().item()
+        for target in (0.05, 0.1):
+            for k in range(3):
+                child = brp.perturb(actor, states, target, generator=torch.Generator().manual_seed(k),
+                                    **({"step": step} if step else {}))
+                delta = (flat(child) - flat(actor)).double()
+                shares.append((delta[least] ** 2).sum().item() / (delta ** 2).sum().item())
+                steps.append(delta.abs().max().item() / max_w)
+                if bounded:
+                    assert steps[-1] <= 2 and shares[-1] <= 0.2, (seed, target, k, steps[-1], shares[-1])
+                    assert 0.5 <= eq7_numpy(actor, child, heldout) / target <= 2, (seed, target, k)
+    if not bounded:
+        assert min(shares) > 0.9 and max(steps) > 2, (shares, steps)
+
+
+def test_step_stats_and_rare_units_by_hand():
+    """brp.step_stats: the largest |step| and the share of ||step||^2 on the 1% of parameters with
+    nonzero sensitivity that have the least, against a sort by hand; brp.rare_units: the share of
+    hidden units positive on fewer than 1% of the states, against a count by hand."""
+    actor = random_mlp(3, 2, nn.ReLU, False, dtype=torch.float32)
+    n = flat(actor).numel()
+    g = torch.Generator().manual_seed(4)
+    sens = torch.rand(n, generator=g) * (torch.rand(n, generator=g) > 0.2)
+    step = torch.randn(n, generator=g)
+    child = copy.deepcopy(actor)
+    torch.nn.utils.vector_to_parameters(flat(actor) + step, child.parameters())
+    stats = brp.step_stats(actor, child, sens, share=0.25)
+    step = flat(child) - flat(actor)  # as float32 holds it
+    live = [i for i in range(n) if sens[i] > 0]
+    least = sorted(live, key=lambda i: sens[i].item())[:int(0.25 * len(live))]
+    assert stats["max_step"] == pytest.approx(max(abs(x) for x in step.tolist()))
+    assert stats["low_sens_share"] == pytest.approx(sum(step[i].item() ** 2 for i in least) / sum(x * x for x in step.tolist()))
+    states = torch.randn(300, 5, generator=g)
+
+    def rare_by_hand():
+        x, counts = states, []
+        for m in actor:
+            x = m(x)
+            if isinstance(m, nn.ReLU):
+                counts += [(x[:, j] > 0).sum().item() < 0.05 * len(states) for j in range(x.shape[1])]
+        return sum(counts) / len(counts)
+
+    with torch.no_grad():
+        assert brp.rare_units(actor, states, share=0.05) == pytest.approx(rare_by_hand())
+        actor[0].bias[:2] = -1e3  # two units that never fire
+        assert brp.rare_units(actor, states, share=0.05) == pytest.approx(rare_by_hand()) and rare_by_hand() > 0
+
+
 # ----------------------------------------------------------------------------------------------
 # Eq. 8: BTT
 # ----------------------------------------------------------------------------------------------
@@ -1658,6 +1747,36 @@ def test_population_csv_records_brp_and_btt(first_run):
             assert abs(float(r["brp_divergence"]) - float(r["brp_target"])) <= 5e-3
             assert float(r["trained_divergence"]) >= 0
     assert [r["btt_target"] for r in rows if r["generation"] == "0"] == ["", ""]
+
+
+def test_generations_csv_records_the_center_and_brp_steps(first_run):
+    """Every BEL run writes BRP's diagnostics: one generations.csv row per new center, whose largest
+    |w| per layer (the last row's) is that of center.pt, and each offspring's held-out divergence,
+    largest step and share on the least sensitive 1% in population.csv."""
+    gens = read_rows(first_run, "generations.csv")
+    assert [int(r["generation"]) for r in gens] == list(range(1, len(gens) + 1)) and len(gens) >= 2
+    steps = [int(r["env_steps"]) for r in gens]
+    assert steps == sorted(steps) and steps[0] >= 400
+    center, _ = load_center(first_run)
+    layers = [m for m in center.modules() if isinstance(m, nn.Linear)]
+    assert [float(gens[-1][f"center_max_w{k}"]) for k in (1, 2, 3)] == pytest.approx(
+        [m.weight.abs().max().item() for m in layers], rel=1e-6)
+    assert all(0 <= float(r["center_rare_units"]) <= 1 for r in gens)
+    for r in read_rows(first_run, "population.csv"):
+        if r["btt_target"]:
+            assert float(r["brp_divergence_heldout"]) > 0 and float(r["brp_max_step"]) > 0
+            assert float(r["brp_divergence_heldout"]) != float(r["brp_divergence"])  # other states
+            assert 0 < float(r["brp_low_sens_share"]) <= 1
+
+
+def test_center_stays_bounded_over_many_generations(tmp_path):
+    """Ten generations of a tiny run with the default step: the center's largest |w| stays below 100
+    in every generation (eq. 6's literal step takes it to about 1e3 in four)."""
+    run_dir = tiny_run(tmp_path, "--total-steps", "4400", "--eval-every", "4000", "--eval-episodes", "1")
+    gens = read_rows(run_dir, "generations.csv")
+    assert len(gens) >= 10
+    largest = [max(float(r[f"center_max_w{k}"]) for k in (1, 2, 3)) for r in gens]
+    assert max(largest) < 100, largest
 
 
 class LoopTrace:
