@@ -12,6 +12,7 @@ End to end (bel.py, td3_baseline.py, plot.py, bench.py): run files, reproducibil
 checkpoints and exact resume, bad input.
 """
 import argparse
+import collections
 import copy
 import csv
 import errno
@@ -552,6 +553,52 @@ def test_replay_buffer_ring_overwrite(mode):
     torch.testing.assert_close(action, obs + 0.5)
     torch.testing.assert_close(reward, obs)
     torch.testing.assert_close(next_obs, obs + 1)
+
+
+def counter_rows(start, n):
+    """n ReplayBuffer rows for steps start.. start+n-1: s = t, a = t + 0.5, r = t, s' = t + 1, terminal t odd."""
+    ts = list(range(start, start + n))
+    return td3.transition_rows([[t] for t in ts], [[t + 0.5] for t in ts], [float(t) for t in ts],
+                               [[t + 1] for t in ts], [t % 2 for t in ts])
+
+
+def test_replay_buffer_is_a_ring_like_a_bounded_deque():
+    """After every add and every extend (chunks smaller than the space left, straddling the end,
+    exactly the capacity, larger than it), the buffer holds exactly the last `capacity` rows of a
+    collections.deque(maxlen=capacity) fed the same rows, oldest at ptr; size = min(rows, capacity)
+    and ptr = rows mod capacity."""
+    cap = 7
+    buf, ref, t = td3.ReplayBuffer(1, 1, cap), collections.deque(maxlen=cap), 0
+    for op in [("add", 3), ("extend", 2), ("extend", 4), ("extend", 1), ("add", 2), ("extend", 15),
+               ("extend", 7), ("extend", 6), ("add", 9), ("extend", 22)]:
+        kind, n = op
+        rows = counter_rows(t, n)
+        if kind == "add":
+            for r in rows:
+                buf.add(r[0:1].numpy(), r[1:2].numpy(), r[2].item(), r[3:4].numpy(), r[4].item())
+        else:
+            buf.extend(rows)
+        ref.extend(rows.tolist())
+        t += n
+        assert (buf.size, buf.ptr) == (min(t, cap), t % cap), op
+        oldest_first = [(buf.ptr - buf.size + i) % cap for i in range(buf.size)]
+        assert buf.data[oldest_first].tolist() == list(ref), op
+
+
+@pytest.mark.parametrize("cap, n", [(10, 6), (5, 13)], ids=["partly filled", "wrapped"])
+def test_replay_buffer_samples_filled_rows_uniformly(cap, n):
+    """sample draws only filled rows, uniformly: a chi-square test of 20,000 draws against equal
+    counts (chi-square's critical value at p = 0.001: 20.5 for 6 rows, 5 degrees of freedom; 18.5
+    for 5 rows), on a partly filled buffer and on one that has wrapped."""
+    buf = td3.ReplayBuffer(1, 1, cap)
+    buf.extend(counter_rows(0, n))
+    obs = buf.sample(20000, torch.Generator().manual_seed(3))[0][:, 0].long().tolist()
+    filled = list(range(max(0, n - cap), n))
+    assert set(obs) == set(filled)
+    counts = np.array([obs.count(v) for v in filled])
+    expected = len(obs) / len(filled)
+    critical = {6: 20.515, 5: 18.467}[len(filled)]
+    assert ((counts - expected) ** 2 / expected).sum() < critical
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1606,10 +1653,13 @@ def read_rows(run_dir, name, drop=TIMING):
 
 
 def test_resume_after_kill_equals_the_run_in_one_go(tmp_path):
-    """kill -9 between checkpoints, then --resume: eval.csv, population.csv and the center equal
-    those of the uninterrupted run (timing columns aside); rows written after the checkpoint are replaced."""
-    whole = tiny_run(tmp_path / "whole", "--total-steps", "2400")
-    argv = TINY + ["--total-steps", "2400", "--out", str(tmp_path / "killed")]
+    """kill -9 between checkpoints, then --resume: eval.csv, population.csv, generations.csv and the
+    center equal those of the uninterrupted run (timing columns aside); rows written after the
+    checkpoint are replaced. The buffer (700 rows) has wrapped before the kill: the final buffers'
+    rows, size and ptr are the same too."""
+    tiny = ["--total-steps", "2400", "--buffer-size", "700"]
+    whole = tiny_run(tmp_path / "whole", *tiny)
+    argv = TINY + tiny + ["--out", str(tmp_path / "killed")]
     proc = subprocess.Popen([sys.executable, "bel.py", *argv], cwd=HERE, stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True)
     for line in proc.stdout:  # each progress line follows that iteration's checkpoint
@@ -1619,20 +1669,27 @@ def test_resume_after_kill_equals_the_run_in_one_go(tmp_path):
     proc.wait()
     run_dir = str(tmp_path / "killed" / os.listdir(tmp_path / "killed")[0])
     assert int(read_rows(run_dir, "eval.csv")[-1]["steps"]) < 2400
+    buffer = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["buffer"]
+    assert buffer["size"] == 700 and buffer["ptr"] == 1200 % 700  # the checkpoint after the wrap
     with open(os.path.join(run_dir, "eval.csv"), "a") as f:  # as if killed between a row and its checkpoint
         f.write("99999,9,9,0,0,123.0,0.0\n")
     with open(os.path.join(run_dir, "population.csv"), "a") as f:
         f.write("99,0,0.1,0.1,0.1,0.1,123.0\n")
+    with open(os.path.join(run_dir, "generations.csv"), "a") as f:
+        f.write("99,99999,1,1,1,0\n")
     resumed = subprocess.run([sys.executable, "bel.py", "--resume", run_dir], cwd=HERE, capture_output=True,
                              text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr
     assert "resuming at 1200 env steps" in resumed.stdout
     assert "resumed_with" not in load_center(run_dir)[1]  # the same code on the same machine
-    for name in ("eval.csv", "population.csv"):
+    for name in ("eval.csv", "population.csv", "generations.csv"):
         assert read_rows(run_dir, name) == read_rows(whole, name)
     a, _ = load_center(whole)
     b, _ = load_center(run_dir)
     assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
+    ends = [torch.load(os.path.join(d, "checkpoint.pt"), weights_only=False)["buffer"] for d in (whole, run_dir)]
+    assert ends[0]["size"] == ends[1]["size"] == 700 and ends[0]["ptr"] == ends[1]["ptr"]
+    assert torch.equal(ends[0]["data"], ends[1]["data"])
 
 
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
@@ -1939,11 +1996,21 @@ def test_distillation_is_handed_the_rolled_out_offspring_and_their_returns(tmp_p
         assert torch.equal(flat(center), student)
 
 
-def test_td3_baseline_end_to_end(tmp_path):
+@pytest.fixture(scope="module")
+def td3_run(tmp_path_factory):
+    return td3_baseline.main(["--total-steps", "1500", "--start-steps", "500", "--eval-every", "500",
+                              "--eval-episodes", "2", "--hidden", "16,16", "--batch-size", "16",
+                              "--max-episode-steps", "200", "--threads", "1", "--out", str(tmp_path_factory.mktemp("td3"))])
+
+
+@pytest.fixture(scope="module")
+def ensemble_run(tmp_path_factory):
+    return tiny_run(tmp_path_factory.mktemp("ensemble"), "--ensemble")
+
+
+def test_td3_baseline_end_to_end(td3_run):
     """python td3_baseline.py writes the same eval.csv format, one row per --eval-every steps, and a loadable actor."""
-    run_dir = td3_baseline.main(["--total-steps", "1500", "--start-steps", "500", "--eval-every", "500",
-                                 "--eval-episodes", "1", "--hidden", "16,16", "--batch-size", "16",
-                                 "--max-episode-steps", "200", "--threads", "1", "--out", str(tmp_path)])
+    run_dir = td3_run
     assert "__td3__" in run_dir
     rows = read_eval(run_dir)
     assert list(rows[0]) == ["steps", "generation", "updates", "wall_time", "update_time", "return_mean", "return_std"]
@@ -1954,13 +2021,40 @@ def test_td3_baseline_end_to_end(tmp_path):
     assert cfg["lr"] == 3e-4 and cfg["policy_delay"] == 2 and cfg["algo"] == "td3"
 
 
-def test_ensemble_end_to_end(tmp_path):
+def test_ensemble_end_to_end(ensemble_run):
     """--ensemble: the same learners and buffer, no generations, no population rows."""
-    run_dir = tiny_run(tmp_path, "--ensemble")
+    run_dir = ensemble_run
     assert "__td3-ensemble__" in run_dir
     rows = read_eval(run_dir)
     assert {r["generation"] for r in rows} == {"0"} and int(rows[-1]["steps"]) >= 1400
     assert read_rows(run_dir, "population.csv") == []
+
+
+@pytest.mark.parametrize("run, members", [("first_run", 2), ("ensemble_run", 2), ("td3_run", 0)])
+def test_evaluation_is_the_saved_policy_without_noise_on_the_eval_seeds(run, members, request):
+    """Section 5.3's protocol: the last row of eval.csv is the mean and std over --eval-episodes of
+    the saved policy (BEL: the center; --ensemble: its fittest offspring; TD3: its actor), run
+    without noise in an env seeded once with the evaluation stream's seed (the run seed's
+    SeedSequence word after the offspring's 2 per member and 3 more: init, minibatches, warm-up or
+    training env), whose earlier evaluation episodes took the resets before, and nothing else."""
+    run_dir = request.getfixturevalue(run)
+    actor, cfg = load_center(run_dir)
+    rows = read_eval(run_dir)
+    eval_seed = int(np.random.SeedSequence(cfg["seed"]).generate_state(2 * members + 4)[2 * members + 3])
+    env = gym.make(cfg["env"], max_episode_steps=cfg["max_episode_steps"])
+    env.reset(seed=eval_seed)
+    for _ in range((len(rows) - 1) * cfg["eval_episodes"]):
+        env.reset()
+    returns = []
+    for _ in range(cfg["eval_episodes"]):
+        obs, done, total = env.reset()[0], False, 0.0
+        while not done:
+            with torch.no_grad():
+                action = actor(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total, done = total + float(reward), terminated or truncated
+        returns.append(total)
+    assert (rows[-1]["return_mean"], rows[-1]["return_std"]) == (f"{np.mean(returns):.6f}", f"{np.std(returns):.6f}")
 
 
 def test_play_prints_the_center_returns(first_run, capsys):
