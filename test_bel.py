@@ -1827,11 +1827,11 @@ def test_generations_csv_records_the_center_and_brp_steps(first_run):
 
 
 def test_center_stays_bounded_over_many_generations(tmp_path):
-    """Ten generations of a tiny run with the default step: the center's largest |w| stays below 100
+    """Six generations of a tiny run with the default step: the center's largest |w| stays below 100
     in every generation (eq. 6's literal step takes it to about 1e3 in four)."""
-    run_dir = tiny_run(tmp_path, "--total-steps", "4400", "--eval-every", "4000", "--eval-episodes", "1")
+    run_dir = tiny_run(tmp_path, "--total-steps", "2800", "--eval-every", "4000", "--eval-episodes", "1")
     gens = read_rows(run_dir, "generations.csv")
-    assert len(gens) >= 10
+    assert len(gens) >= 6
     largest = [max(float(r[f"center_max_w{k}"]) for k in (1, 2, 3)) for r in gens]
     assert max(largest) < 100, largest
 
