@@ -2129,6 +2129,30 @@ def test_readme_tables_are_plot_tables_of_the_committed_runs():
             assert row in readme, row
 
 
+def github_anchor(heading):
+    """The id GitHub gives a markdown heading: lower case, punctuation but - dropped, spaces as -."""
+    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+
+
+def test_readme_claims_table_links_resolve():
+    """Every link in the README's claims table resolves: a results folder that exists, or a heading
+    of README.md or results/README.md with that anchor."""
+    readme = open(os.path.join(HERE, "README.md")).read()
+    claims = readme[readme.index("### The paper's claims beside our evidence"):]
+    claims = claims[:claims.index("\n### ", 1)]
+    links = re.findall(r"\]\(([^)]+)\)", claims)
+    assert len([l for l in links if l.startswith("results/")]) >= 5 and len(links) >= 15
+
+    def anchors(path):
+        return {github_anchor(h) for h in re.findall(r"^#+ (.+)$", open(os.path.join(HERE, path)).read(), re.M)}
+
+    for link in links:
+        path, _, anchor = link.partition("#")
+        assert os.path.exists(os.path.join(HERE, path or "README.md")), link
+        if anchor:
+            assert anchor in anchors(path or "README.md"), link
+
+
 @pytest.mark.parametrize("ablation", [["--brp-max-delta", "0"], ["--alpha", "0"], ["--recombine", "distill"]])
 def test_figure_3_ablations_run(ablation, tmp_path):
     """The ablations of Figure 3 run end to end; without BRP every offspring starts as the center."""
