@@ -303,6 +303,18 @@ def top_share(actions_a, actions_b, share=0.01):
     return (per_state[:max(1, round(share * len(per_state)))].sum() / per_state.sum()).item()
 
 
+def saved_center(run_dir):
+    """A run folder's config and its center.pt as a td3.Actor; one line if either cannot be read."""
+    cfg = plumbing.load_config(run_dir)
+    actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
+    path = os.path.join(run_dir, "center.pt")
+    try:
+        actor.load_state_dict(torch.load(path, map_location="cpu"))
+    except Exception as e:
+        raise plumbing.UsageError(f"cannot load {path} ({type(e).__name__}: {e})") from None
+    return cfg, actor
+
+
 def own_states(run_dir, actor, n, seed=0):
     """n states of the actor's own roll-outs with the runs' exploration noise (0.1), shuffled."""
     cfg = plumbing.load_config(run_dir)
@@ -323,15 +335,13 @@ def brp_steps(run_dirs, targets=(0.05, 0.1), draws=5, search=256, heldout=2000):
     action change on the 1% of held-out states that change most; then eq. 7 against the authors'
     divergence as the search's metric, with the default step."""
     plumbing.set_threads(1)
+    centers = [(run_dir, *saved_center(run_dir)) for run_dir in run_dirs]  # bad folders fail before any output
     print(f"\nmachine: {cpu_model()}; {search} search states and {heldout} held-out states of each actor's own "
           f"noisy roll-outs; mean (max) over {draws} draws per row\n")
     print("| actor | step | target | largest step | share on least sensitive 1% | d search | d held-out | "
           "top 1% held-out states |\n|---|---|---|---|---|---|---|---|")
     concentration = []
-    for run_dir in run_dirs:
-        cfg = plumbing.load_config(run_dir)
-        actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
-        actor.load_state_dict(torch.load(os.path.join(run_dir, "center.pt"), map_location="cpu"))
+    for run_dir, cfg, actor in centers:
         states = own_states(run_dir, actor, search + heldout)
         s, h = states[:search], states[search:]
         sens = sensitivity(actor, s)

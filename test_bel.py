@@ -2175,6 +2175,19 @@ def test_bench_quick_runs_to_the_end():
     assert re.search(r"\| 2\. BRP.*\| [\d.]+ s; 100% \|", lines[2]), lines[2]  # every offspring within eps
 
 
+def test_bench_brp_compares_the_step_forms_on_a_saved_center(first_run, capsys):
+    """bench.py --brp on a run folder: one row per step form and target, the literal step with all
+    of ||step||^2 on the least sensitive 1%, then the search metric's rows (eq. 7, the authors')."""
+    import bench
+    bench.brp_steps([first_run], targets=(0.05,), draws=1, search=64, heldout=200)
+    rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "---" not in line]
+    steps = [r[1] for r in rows if r[1] in ("authors", "floor", "literal")]
+    assert steps == ["authors", "floor", "literal"]
+    literal = next(r for r in rows if r[1] == "literal")
+    assert float(literal[4].split()[0]) > 0.9
+    assert [r[1] for r in rows if r[1].startswith(("eq. 7", "authors'"))] == ["eq. 7", "authors' (mean of per-state norms)"]
+
+
 # ------------------------------------------------------------------------------------------------
 # The TD3 baseline's resume, and sweeps (sweep.py, submitit)
 # ------------------------------------------------------------------------------------------------
