@@ -1,20 +1,21 @@
 """Behavior-Regularized Perturbation (BRP), section 4.2 of Chen & He, CoRL 2022.
 
-sensitivity  eq. 5   how strongly each parameter moves the actions, from exact per-sample gradients
-divergence   eq. 7   behaviour distance between two policies on a batch of states
-step_scale   eq. 6     the per-parameter factor of the random step: 1 / Sens, or a bounded form
+sensitivity  eq. 5                     how strongly each parameter moves the actions, from exact per-sample gradients
+divergence   eq. 7                     behaviour distance between two policies on a batch of states
+step_scale   eq. 6                     the per-parameter factor of the random step: 1 / Sens, or bounded
 perturb      Algorithm 1, lines 4-13   one offspring at a target divergence, via eq. 6
 brp          Algorithm 1               lambda offspring of a center policy
 step_stats, rare_units                 diagnostics: how a step is spread, units that seldom fire
 
 Eq. 6 taken literally (delta / Sens) is unbounded: a parameter that barely moves the actions on
-the search states takes a huge step. On trained actors (HalfCheetah and Walker2d 64-64, HalfCheetah
-256-256), one literal perturbation to targets 0.05-0.1 puts 100% of ||theta~ - theta||^2 on the 1%
-least sensitive parameters, with single steps of 3 to 535; those parameters act on rare states the
-critic's gradient seldom sees, recombination carries them into the center, and over 1M env steps
-its weights reach 1e3-3e5. The default step is therefore the authors' code's, delta / (25.6 Sens + 1)
-(their Sens is 25.6 x eq. 5; the + 1 caps the step where Sens is tiny), which on the same actors
-takes steps below 1 and meets the target on held-out states too (bench.py --brp, README).
+the search states takes a huge step. On three actors trained without BRP (HalfCheetah and Walker2d
+64-64, HalfCheetah 256-256), literal perturbations to targets 0.05-0.1 put 100% of
+||theta~ - theta||^2 on the 1% least sensitive parameters, with entries up to 3,250; those
+parameters act on rare states the critic's gradient seldom sees, recombination carries them into
+the center, and over 1M env steps its weights reach 1e3-3e5. The default step is therefore the
+authors' code's, delta / (25.6 Sens + 1) (their Sens is 25.6 x eq. 5; the + 1 caps the step where
+Sens is tiny): on the same actors its largest entry is 0.3-1.2, 2-3% of its square lies on those
+parameters, and the divergence on held-out states is within 2.3x of the target (bench.py --brp).
 
 Works on any `nn.Module` that is an MLP of `nn.Linear` layers and elementwise activations
 (each sample's output depends on that sample alone).
