@@ -238,6 +238,9 @@ class Population:
             "generation": {k: getattr(self, k) for k in GENERATION_STATE}})
 
     def load(self, state):
+        if "brp_stats" not in state["generation"]:
+            raise UsageError(f"the checkpoint of {self.run.dir} was written before BRP's step was bounded; this "
+                             "bel.py cannot resume it: start a new run, or resume it with the commit in its config.json")
         self.center.load_state_dict(state["center"])
         self.learner.load_state_dict(state["learner"])
         b = state["buffer"]
@@ -252,7 +255,7 @@ class Population:
 
 
 GENERATION_STATE = ("lengths", "since_tell", "btt_targets", "brp_targets", "brp_stats")
-HELDOUT_STATES = 2000  # buffer states, apart from BRP's search states, on which its divergence is checked
+HELDOUT_STATES = 2000  # buffer states drawn independently of BRP's search states to check its divergence on
 
 
 def check_finite(generation, stats, actors, returns=None):

@@ -287,9 +287,9 @@ def bench_side_by_side(rows, hidden, batch, n_updates, n=5):
     return total
 
 
-BRP_CENTERS = ["results/halfcheetah-64-1m/HalfCheetah-v4__td3-ensemble__seed0",
-               "results/walker2d-64-1m/Walker2d-v4__bel-no-brp__seed0",
-               "results/halfcheetah-256-1m/HalfCheetah-v4__td3__seed0"]
+BRP_CENTERS = [os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", d) for d in (
+    "halfcheetah-64-1m/HalfCheetah-v4__td3-ensemble__seed0", "walker2d-64-1m/Walker2d-v4__bel-no-brp__seed0",
+    "halfcheetah-256-1m/HalfCheetah-v4__td3__seed0")]
 
 
 def authors_divergence(actions_a, actions_b):
@@ -347,7 +347,7 @@ def brp_steps(run_dirs, targets=(0.05, 0.1), draws=5, search=256, heldout=2000):
         sens = sensitivity(actor, s)
         with torch.no_grad():
             on_s, on_h = actor(s), actor(h)
-        name = f"{os.path.basename(run_dir)} ({cfg['hidden'][0]}-{cfg['hidden'][1]}, max abs w " \
+        name = f"{os.path.basename(run_dir)} ({'-'.join(map(str, cfg['hidden']))}, max abs w " \
                f"{max(p.abs().max().item() for p in actor.parameters()):.3g})"
         for step in STEPS:
             for target in targets:
@@ -374,11 +374,15 @@ def brp_steps(run_dirs, targets=(0.05, 0.1), draws=5, search=256, heldout=2000):
             for target in targets:
                 tops = []
                 for k in range(draws):
-                    child = perturb(actor, s, target, sens, generator=torch.Generator().manual_seed(k), metric=metric)
+                    try:
+                        child = perturb(actor, s, target, sens, generator=torch.Generator().manual_seed(k), metric=metric)
+                    except RuntimeError:
+                        continue
                     with torch.no_grad():
                         c_s, c_h = child(s), child(h)
                     tops.append([top_share(c_s, on_s), top_share(c_h, on_h), divergence(c_h, on_h).item()])
-                concentration.append((name, metric, target, np.mean(tops, 0)))
+                if tops:
+                    concentration.append((name, metric, target, np.mean(tops, 0)))
     print("\nThe search's metric, default step: the share of the squared action change on the 1% of states that "
           "change most\n\n| actor | metric | target | top 1% search states | top 1% held-out states | "
           "d held-out (eq. 7) |\n|---|---|---|---|---|---|")

@@ -5,8 +5,8 @@
 #     mkdir -p ~/bel-campaign && nohup bash campaign.sh ~/bel-campaign >> ~/bel-campaign/campaign.log 2>&1 &
 #
 # It runs from a clone of this checkout's commit (CAMPAIGN/code-<commit>), so that every run's
-# config.json names a commit without uncommitted changes. Two cores: two 1-thread runs side by side
-# at 64-64 (bench.py --scaling: the faster way there). Items a-d (results/, made with eq. 6's literal
+# config.json names a commit without uncommitted changes. Two cores: 1-thread runs at 64-64, two
+# side by side (bench.py --scaling: the faster way there), a short third one beside them at first. Items a-d (results/, made with eq. 6's literal
 # step) are complete; their sweep commands are in the README.
 set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
@@ -26,6 +26,8 @@ python sweep.py --envs Walker2d-v4 $screen & walker=$!
 python sweep.py --envs HalfCheetah-v4 $screen & cheetah=$!
 python sweep.py --envs Walker2d-v4 --seeds 0 --algos bel-no-brp --out "$out/control-50k" --threads 1 \
     --total-steps 50000 --hidden 64,64 $every
-wait $walker
-wait $cheetah
+failed=0
+wait "$walker" || failed=1
+wait "$cheetah" || failed=1
+[ "$failed" = 0 ] || { echo "$(date -u '+%F %T') a screen failed: see its run folder's error and submitit logs"; exit 1; }
 echo "$(date -u '+%F %T') campaign done"

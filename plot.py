@@ -76,12 +76,18 @@ def load_run(path):
 
 def center_max_w(path):
     """The largest |w| of the weight matrices in the run's center.pt (None without one or torch)."""
+    center = os.path.join(path, "center.pt")
     try:
         import torch
-        state = torch.load(os.path.join(path, "center.pt"), map_location="cpu")
-    except (ImportError, OSError):
+    except ImportError:
         return None
-    return max(v.abs().max().item() for k, v in state.items() if k.endswith("weight"))
+    if not os.path.exists(center):
+        return None
+    try:
+        state = torch.load(center, map_location="cpu")
+        return max(v.abs().max().item() for k, v in state.items() if k.endswith("weight"))
+    except Exception as e:
+        raise SystemExit(f"plot.py: error: {center} cannot be read ({type(e).__name__}); copy it again from its run")
 
 
 def group_runs(runs):

@@ -1722,6 +1722,7 @@ def checkpointed_runs(tmp_path_factory):
     ("truncated", "cannot read the checkpoint"),
     ("other sizes", "does not match"),
     ("older format", "older bel.py"),
+    ("before the bounded step", "written before BRP's step was bounded"),
 ])
 def test_bad_checkpoint_is_one_line_and_exit_2(checkpointed_runs, damage, message, tmp_path, capsys):
     """A missing, partial, mismatched or older-format checkpoint: one clear line, exit code 2."""
@@ -1736,6 +1737,10 @@ def test_bad_checkpoint_is_one_line_and_exit_2(checkpointed_runs, damage, messag
         open(ckpt, "wb").write(data[:len(data) // 2])
     elif damage == "other sizes":
         shutil.copy(os.path.join(checkpointed_runs[1], "checkpoint.pt"), ckpt)
+    elif damage == "before the bounded step":  # its generation state had BRP's divergences alone
+        state = torch.load(ckpt, weights_only=False)
+        state["generation"]["brp_divergences"] = [s.get("brp_divergence") for s in state["generation"].pop("brp_stats")]
+        torch.save(state, ckpt)
     else:  # as written before the batched learner: no format in its metadata
         state = torch.load(ckpt, weights_only=False)
         del state["meta"]["format"]
@@ -2129,9 +2134,15 @@ def test_readme_tables_are_plot_tables_of_the_committed_runs():
             assert row in readme, row
 
 
-def github_anchor(heading):
-    """The id GitHub gives a markdown heading: lower case, punctuation but - dropped, spaces as -."""
-    return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+def github_anchors(text):
+    """The ids GitHub gives a markdown file's headings: lower case, punctuation but - dropped, spaces
+    as -, and -1, -2, ... after a heading's second, third, ... occurrence."""
+    seen, anchors = collections.Counter(), set()
+    for heading in re.findall(r"^#+ (.+)$", text, re.M):
+        slug = re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+        anchors.add(slug + (f"-{seen[slug]}" if seen[slug] else ""))
+        seen[slug] += 1
+    return anchors
 
 
 def test_readme_claims_table_links_resolve():
@@ -2143,14 +2154,12 @@ def test_readme_claims_table_links_resolve():
     links = re.findall(r"\]\(([^)]+)\)", claims)
     assert len([l for l in links if l.startswith("results/")]) >= 5 and len(links) >= 15
 
-    def anchors(path):
-        return {github_anchor(h) for h in re.findall(r"^#+ (.+)$", open(os.path.join(HERE, path)).read(), re.M)}
-
     for link in links:
         path, _, anchor = link.partition("#")
-        assert os.path.exists(os.path.join(HERE, path or "README.md")), link
+        path = os.path.join(HERE, path or "README.md")
+        assert os.path.exists(path), link
         if anchor:
-            assert anchor in anchors(path or "README.md"), link
+            assert anchor in github_anchors(open(path).read()), link
 
 
 @pytest.mark.parametrize("ablation", [["--brp-max-delta", "0"], ["--alpha", "0"], ["--recombine", "distill"]])
@@ -2184,7 +2193,7 @@ def test_bench_brp_compares_the_step_forms_on_a_saved_center(first_run, capsys):
     steps = [r[1] for r in rows if r[1] in ("authors", "floor", "literal")]
     assert steps == ["authors", "floor", "literal"]
     literal = next(r for r in rows if r[1] == "literal")
-    assert float(literal[4].split()[0]) > 0.9
+    assert "no draw" not in literal[3] and float(literal[4].split()[0]) > 0.9, literal
     assert [r[1] for r in rows if r[1].startswith(("eq. 7", "authors'"))] == ["eq. 7", "authors' (mean of per-state norms)"]
 
 
