@@ -2,7 +2,7 @@
 
     python bench.py           the table for the README (about eight minutes on 2 cores)
     python bench.py --quick   the same table at small sizes, in seconds (for the tests)
-    python bench.py --brp [CENTER_DIR ...]   eq. 6's three step forms on saved centers, no training
+    python bench.py --brp [RUN_DIR ...] [--brp-states 256]   eq. 6's step forms on saved centers, no training
 
 1. one TD3 update, ours (td3.py, one member) against a plain Fujimoto-style reference written
    below, one thread
@@ -334,6 +334,8 @@ def brp_steps(run_dirs, targets=(0.05, 0.1), draws=5, search=256, heldout=2000):
     the divergence (eq. 7) on the search and the held-out states, and the share of the squared
     action change on the 1% of held-out states that change most; then eq. 7 against the authors'
     divergence as the search's metric, with the default step."""
+    if search < 1:
+        raise plumbing.UsageError(f"--brp-states must be at least 1, got {search}")
     plumbing.set_threads(1)
     centers = [(run_dir, *saved_center(run_dir)) for run_dir in run_dirs]  # bad folders fail before any output
     print(f"\nmachine: {cpu_model()}; {search} search states and {heldout} held-out states of each actor's own "
@@ -437,14 +439,15 @@ def main():
     p.add_argument("--quick", action="store_true", help="small sizes and few repeats, in seconds")
     p.add_argument("--scaling", action="store_true", help="only the thread scaling of the population update")
     p.add_argument("--brp", nargs="*", metavar="RUN_DIR",
-                   help=f"only eq. 6's step forms on the center.pt of these runs (default: {', '.join(BRP_CENTERS)})")
+                   help="only eq. 6's step forms on the center.pt of these runs (default: the three of results/README.md)")
+    p.add_argument("--brp-states", type=int, default=256, help="with --brp: the states BRP searches on")
     args = p.parse_args()
     quick = args.quick
     plumbing.quiet_known_warnings()
     if args.scaling:
         return scaling(quick)
     if args.brp is not None:
-        return plumbing.cli("bench.py", brp_steps, args.brp or BRP_CENTERS)
+        return plumbing.cli("bench.py", brp_steps, args.brp or BRP_CENTERS, (0.05, 0.1), 5, args.brp_states)
     plumbing.set_threads(1)  # as bel.py does: subnormals flushed to zero before torch starts its threads
     hidden, batch = ((64, 64), 64) if quick else ((256, 256), 256)
     sizes = [(64, 64)] if quick else [(256, 256), (64, 64)]
