@@ -27,9 +27,9 @@ import torch
 
 from brp import STEPS, brp, divergence, rare_units, sensitivity, step_stats, stratified_targets
 from btt import btt_loss
-from plumbing import (Run, RunError, UsageError, add_noise_args, add_run_dir_args, check_args, cli, env_rng,
-                      load_config, make_env, parser, positive_ints, quiet_known_warnings, random_action, resume_args,
-                      rollout, set_threads, stream_seeds)
+from plumbing import (Run, RunError, UsageError, add_matmul_arg, add_noise_args, add_run_dir_args, check_args, cli,
+                      env_rng, load_config, make_env, parser, positive_ints, quiet_known_warnings, random_action,
+                      resume_args, rollout, set_threads, stream_seeds)
 from recombine import distill, recombine
 from td3 import TD3, Actor, ReplayBuffer, linears, transition_rows
 
@@ -66,6 +66,7 @@ def build_parser():
     p.add_argument("--threads", type=int, default=None, help="torch threads; all cores if not given")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu",
                    help="where the buffer and the updates run (roll-outs, BRP, recombination and evaluation stay on the CPU)")
+    add_matmul_arg(p)
     add_run_dir_args(p)
     p.add_argument("--play", metavar="RUN_DIR", help="run RUN_DIR's center policy without noise and print its returns")
     p.add_argument("--episodes", type=int, default=10, help="episodes for --play")
@@ -126,7 +127,7 @@ class Population:
         self.center = Actor(obs_dim, act_dim, space.low, space.high, args.hidden)
         self.learner = TD3(obs_dim, act_dim, space.low, space.high, args.hidden, n=n, lr=args.lr, gamma=args.gamma,
                            tau=args.tau, policy_noise=args.policy_noise, noise_clip=args.noise_clip,
-                           batch_size=args.batch_size, device=args.device)
+                           batch_size=args.batch_size, matmul=args.matmul, device=args.device)
         self.lengths, self.since_tell = [], 0
         self.btt_targets, self.brp_targets, self.brp_stats = [None] * n, [None] * n, [{}] * n
         if self.run.state is not None:

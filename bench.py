@@ -3,6 +3,8 @@
     python bench.py           the table for the README (about eight minutes on 2 cores)
     python bench.py --quick   the same table at small sizes, in seconds (for the tests)
     python bench.py --brp [RUN_DIR ...] [--brp-states 256]   eq. 6's step forms on saved centers, no training
+    python bench.py --precision   the population update in fp32 and with --matmul bf16, in turns
+    python bench.py --matmul bf16   the table with the learner's matmuls in bf16 (items 3-5)
 
 1. one TD3 update, ours (td3.py, one member) against a plain Fujimoto-style reference written
    below, one thread
@@ -35,7 +37,7 @@ import bel
 import plumbing
 from brp import STEPS, brp, divergence, perturb, sensitivity, step_stats
 from btt import btt_loss
-from td3 import TD3, Actor, ReplayBuffer, transition_rows
+from td3 import MATMULS, TD3, Actor, ReplayBuffer, transition_rows
 
 OBS, ACT = 17, 6  # HalfCheetah
 
@@ -159,7 +161,7 @@ def bench_brp(rows, hidden, repeats, n=5, max_delta=0.1, eps=5e-3):
     return statistics.median(times), hits / total
 
 
-def bench_throughput(rows, hidden, batch, n_updates, repeats, n=5):
+def bench_throughput(rows, hidden, batch, n_updates, repeats, n=5, matmul="fp32"):
     """Learner updates per second of one generation's training: n learners, n_updates each, with
     eq. 8 against a center. Three configurations take turns, generation by generation, so a slow
     spell of the machine hits all alike. Returns {label: (median rate, median ratio to the first
@@ -170,7 +172,8 @@ def bench_throughput(rows, hidden, batch, n_updates, repeats, n=5):
 
     def learners(k, members):
         torch.manual_seed(0)
-        return [TD3(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden, n=members, batch_size=batch) for _ in range(k)]
+        return [TD3(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden, n=members, batch_size=batch, matmul=matmul)
+                for _ in range(k)]
 
     center = Actor(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden)
     targets = [(i + 0.5) / n for i in range(n)]
@@ -230,22 +233,22 @@ def thread_counts(cores):
     return counts + [cores]
 
 
-def population_learner(rows, hidden, batch, n, device="cpu"):
+def population_learner(rows, hidden, batch, n, device="cpu", matmul="fp32"):
     """The generation's training of bench item 3: n members, eq. 8 against a center."""
     buffer = ReplayBuffer(OBS, ACT, len(rows), device)
     buffer.extend(rows)
     torch.manual_seed(0)
-    learner = TD3(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden, n=n, batch_size=batch, device=device)
+    learner = TD3(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden, n=n, batch_size=batch, matmul=matmul, device=device)
     center = Actor(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden).to(device)
     loss = btt_loss(center, [(i + 0.5) / n for i in range(n)], 0.1, 1.0)
     gen = torch.Generator(device).manual_seed(0)
     return lambda k: learner.train(buffer, k, loss, gen)  # train() ends by reading its losses
 
 
-def bench_threads(rows, hidden, batch, n_updates, repeats, n=5):
+def bench_threads(rows, hidden, batch, n_updates, repeats, n=5, matmul="fp32"):
     """--scaling: the population's learner updates per second at each thread count, the counts
     taking turns; {threads: (median rate, median ratio to 1 thread in the same turn)}."""
-    train = population_learner(rows, hidden, batch, n)
+    train = population_learner(rows, hidden, batch, n, matmul=matmul)
     counts = thread_counts(os.cpu_count())
     rates = {t: [] for t in counts}
     for threads in counts:
@@ -260,9 +263,9 @@ def bench_threads(rows, hidden, batch, n_updates, repeats, n=5):
     return {t: (statistics.median(r), statistics.median(x / b for x, b in zip(r, rates[1]))) for t, r in rates.items()}
 
 
-def side_by_side_worker(rows, hidden, batch, n_updates, n, barrier, results):
+def side_by_side_worker(rows, hidden, batch, n_updates, n, matmul, barrier, results):
     plumbing.set_threads(1)
-    train = population_learner(rows, hidden, batch, n)
+    train = population_learner(rows, hidden, batch, n, matmul=matmul)
     train(3)
     barrier.wait()
     t = time.perf_counter()
@@ -270,14 +273,14 @@ def side_by_side_worker(rows, hidden, batch, n_updates, n, barrier, results):
     results.put(n * n_updates / (time.perf_counter() - t))
 
 
-def bench_side_by_side(rows, hidden, batch, n_updates, n=5):
+def bench_side_by_side(rows, hidden, batch, n_updates, n=5, matmul="fp32"):
     """--scaling: one 1-thread process per core, all training at once (runs side by side, as
     `sweep.py --parallel CORES --threads 1` does): their summed learner updates per second."""
     import multiprocessing as mp
     ctx = mp.get_context("spawn")
     cores = os.cpu_count()
     barrier, results = ctx.Barrier(cores), ctx.Queue()
-    procs = [ctx.Process(target=side_by_side_worker, args=(rows, hidden, batch, n_updates, n, barrier, results))
+    procs = [ctx.Process(target=side_by_side_worker, args=(rows, hidden, batch, n_updates, n, matmul, barrier, results))
              for _ in range(cores)]
     for proc in procs:
         proc.start()
@@ -393,22 +396,23 @@ def brp_steps(run_dirs, targets=(0.05, 0.1), draws=5, search=256, heldout=2000):
         print(f"| {name} | {label} | {target} | {top_s:.3f} | {top_h:.3f} | {d_h:.3g} |")
 
 
-def scaling(quick):
+def scaling(quick, matmul="fp32"):
     """--scaling: how the population update (lambda = 5, batch 256, eq. 8) scales with torch's threads
-    at 256-256 and 64-64, against one 1-thread process per core side by side; the GPU rows where CUDA exists."""
+    at 256-256 and 64-64, against one 1-thread process per core side by side, with the learner's
+    matmuls in `matmul`; the GPU rows (fp32) where CUDA exists."""
     plumbing.set_threads(1)
     rows, batch, cores = random_transitions(2000 if quick else 20000), 64 if quick else 256, os.cpu_count()
     sizes = [(64, 64)] if quick else [(256, 256), (64, 64)]
     print(f"\nmachine: {cpu_model()}, {cores} cores, torch {torch.__version__}; population of 5, batch {batch}, "
-          "eq. 8; learner updates per second (ratio to 1 thread, measured in turns)\n")
+          f"eq. 8, --matmul {matmul}; learner updates per second (ratio to 1 thread, measured in turns)\n")
     print("| size | configuration | updates/s | ratio to 1 thread |\n|---|---|---|---|")
     for hidden in sizes:
         k = 10 if quick else (60 if hidden[0] > 64 else 300)
         size = f"{hidden[0]}-{hidden[1]}"
-        rates = bench_threads(rows, hidden, batch, k, repeats=1 if quick else 3)
+        rates = bench_threads(rows, hidden, batch, k, repeats=1 if quick else 3, matmul=matmul)
         for threads, (rate, ratio) in rates.items():
             print(f"| {size} | one run, {threads} thread{'s' * (threads > 1)} | {rate:.0f} | {ratio:.2f}x |", flush=True)
-        total = bench_side_by_side(rows, hidden, batch, k)
+        total = bench_side_by_side(rows, hidden, batch, k, matmul=matmul)
         print(f"| {size} | {cores} runs side by side, 1 thread each (summed) | {total:.0f} | "
               f"{total / rates[1][0]:.2f}x |", flush=True)
         if torch.cuda.is_available():
@@ -421,6 +425,34 @@ def scaling(quick):
                   f"{5 * (1_000_000 - 10_000) / rate / 3600:.1f} h | |", flush=True)
     if not torch.cuda.is_available():
         print("\nno CUDA device: the GPU rows (population throughput, roll-out forward, 1M-step time) need one")
+
+
+def precision(quick, n=5):
+    """--precision: the population update (lambda = 5, batch 256, eq. 8) with --matmul fp32 and bf16
+    taking turns, at 256-256 and 64-64, at 1 and 2 threads (and all cores, where there are more)."""
+    rows, batch, cores = random_transitions(2000 if quick else 20000), 64 if quick else 256, os.cpu_count()
+    sizes = [(64, 64)] if quick else [(256, 256), (64, 64)]
+    effect = "bf16 matmuls in effect" if plumbing.bf16_in_effect() else \
+        "no bf16 matrix units on this CPU: --matmul bf16 is exact fp32 here and the ratios are noise"
+    print(f"\nmachine: {cpu_model()}, {cores} cores, torch {torch.__version__}; {effect}; population of {n}, batch "
+          f"{batch}, eq. 8; learner updates per second, median of {1 if quick else 5} turns\n")
+    print("| size | threads | fp32 | bf16 | bf16 / fp32 |\n|---|---|---|---|---|")
+    for hidden in sizes:
+        trains = {m: population_learner(rows, hidden, batch, n, matmul=m) for m in MATMULS}
+        k = 10 if quick else (60 if hidden[0] > 64 else 300)
+        for threads in sorted({1, min(2, cores), cores}):
+            plumbing.set_threads(threads)
+            for train in trains.values():
+                train(3)  # first allocations at this thread count and precision
+            rates = {m: [] for m in MATMULS}
+            for _ in range(1 if quick else 5):
+                for m, train in trains.items():
+                    t = time.perf_counter()
+                    train(k)
+                    rates[m].append(n * k / (time.perf_counter() - t))
+            ratio = statistics.median(b / f for f, b in zip(rates["fp32"], rates["bf16"]))
+            print(f"| {hidden[0]}-{hidden[1]} | {threads} | {statistics.median(rates['fp32']):.0f} | "
+                  f"{statistics.median(rates['bf16']):.0f} | {ratio:.2f}x |", flush=True)
 
 
 def bench_run(argv):
@@ -441,11 +473,17 @@ def main():
     p.add_argument("--brp", nargs="*", metavar="RUN_DIR",
                    help="only eq. 6's step forms on the center.pt of these runs (default: the three of results/README.md)")
     p.add_argument("--brp-states", type=int, default=256, help="with --brp: the states BRP searches on")
+    p.add_argument("--precision", action="store_true", help="only the population update in fp32 against --matmul bf16")
+    p.add_argument("--matmul", choices=MATMULS, default="fp32",
+                   help="the learner's matmuls in items 3-5 and --scaling (item 1 compares fp32 with the fp32 reference)")
     args = p.parse_args()
-    quick = args.quick
+    quick, matmul = args.quick, args.matmul
     plumbing.quiet_known_warnings()
+    if args.precision:
+        plumbing.set_threads(1)
+        return precision(quick)
     if args.scaling:
-        return scaling(quick)
+        return scaling(quick, matmul)
     if args.brp is not None:
         return plumbing.cli("bench.py", brp_steps, args.brp or BRP_CENTERS, (0.05, 0.1), 5, args.brp_states)
     plumbing.set_threads(1)  # as bel.py does: subnormals flushed to zero before torch starts its threads
@@ -453,14 +491,14 @@ def main():
     sizes = [(64, 64)] if quick else [(256, 256), (64, 64)]
     run_argv = (["--hidden", "64,64", "--batch-size", "64", "--total-steps", "1500", "--warmup-steps", "1000",
                  "--max-episode-steps", "100", "--eval-every", "1000", "--eval-episodes", "2"] if quick else
-                ["--total-steps", "15000", "--warmup-steps", "10000", "--eval-every", "10000"])
+                ["--total-steps", "15000", "--warmup-steps", "10000", "--eval-every", "10000"]) + ["--matmul", matmul]
     rows = random_transitions(2000 if quick else 20000)
     cores = os.cpu_count()
 
     t_ours, t_ref = bench_update(rows, hidden, batch, block=10 if quick else 50, repeats=3 if quick else 10)
     t_brp, within = bench_brp(rows, (256, 256), repeats=3 if quick else 20)
     k, repeats = (20, 1) if quick else (300, 7)
-    thr = {size: bench_throughput(rows, size, batch, k, repeats) for size in sizes}
+    thr = {size: bench_throughput(rows, size, batch, k, repeats, matmul=matmul) for size in sizes}
     cuda = bench_cuda(rows, hidden, batch, k, repeats) if torch.cuda.is_available() else None
     wall, in_updates = quiet(bench_run, run_argv) if quick else bench_run(run_argv)
     outside = 1 - in_updates / wall
@@ -472,7 +510,7 @@ def main():
 
     size = f"{hidden[0]}-{hidden[1]}, batch {batch}"
     print(f"\nmachine: {platform.processor() or platform.machine()}, {cpu_model()}, {cores} cores, "
-          f"torch {torch.__version__}; {'--quick' if quick else 'full'} settings: {size}\n")
+          f"torch {torch.__version__}; {'--quick' if quick else 'full'} settings: {size}; --matmul {matmul}\n")
     print("| measure | value | target |\n|---|---|---|")
     print(f"| 1. TD3 update, one thread ({size}): ours / reference | {1e3 * t_ours:.2f} ms / {1e3 * t_ref:.2f} ms"
           f" = **{t_ours / t_ref:.2f}** | <= 0.9 |")

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 import delayed_env  # noqa: F401  (registers DelayedHalfCheetah-v4/-v5)
-from td3 import transition_rows
+from td3 import MATMULS, matmul_precision, transition_rows
 
 # ------------------------------------------------------------------------------------------------
 # Errors and arguments
@@ -96,14 +96,23 @@ def resume_args(build_parser, argv):
     if not args.resume:
         return args
     given = {a.split("=")[0] for a in argv if a.startswith("--")}
+    cfg = load_config(args.resume)
+    if "--matmul" in given:
+        raise UsageError(f"{args.resume} was made with --matmul {cfg.get('matmul', 'fp32')} and a resume keeps it: "
+                         "drop --matmul (a run in the other precision is a new run)")
     if given - RESUME_OPTIONS:
         raise UsageError(f"--resume takes its settings from RUN_DIR/config.json; drop {', '.join(sorted(given - RESUME_OPTIONS))}")
-    cfg = load_config(args.resume)
     keep = {"resume": args.resume, **({"threads": args.threads} if "--threads" in given else {})}
     args = build_parser().parse_args([])
     vars(args).update({k: v for k, v in cfg.items() if k in vars(args)}, **keep)
     args.hidden = tuple(args.hidden)
     return args
+
+
+def add_matmul_arg(p):
+    p.add_argument("--matmul", choices=MATMULS, default="fp32",
+                   help="the learner update's matmuls: exact fp32, or bf16 inputs summed in fp32 where the CPU has "
+                        "bf16 matrix units (TF32 on CUDA); BRP, recombination, roll-outs and evaluation stay fp32")
 
 
 def add_run_dir_args(p):
@@ -278,6 +287,24 @@ def machine():
     return {"cpu": cpu, "cores": os.cpu_count()}
 
 
+def cpu_bf16():
+    """Whether this CPU has bf16 matrix instructions (amx_bf16 or avx512_bf16 in /proc/cpuinfo)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def bf16_in_effect():
+    """Whether --matmul bf16 changes a product here: 1 + 2^-10 is 1 in bf16 (7 stored mantissa bits)."""
+    a, b = torch.ones(64, 64), torch.full((64, 64), 1 + 2 ** -10)
+    with matmul_precision("bf16"):
+        low = a @ b
+    return not torch.equal(low, a @ b)
+
+
 def load_config(run_dir):
     try:
         with open(os.path.join(run_dir, "config.json")) as f:
@@ -447,6 +474,9 @@ class Run:
                               keep=(lambda r: int(r["generation"]) < gen) if args.resume else None) if population else None
         self.gen_log = CsvLog(os.path.join(self.dir, "generations.csv"), generations_header(len(args.hidden) + 1),
                               keep=(lambda r: int(r["generation"]) <= gen) if args.resume else None) if population else None
+        if args.matmul == "bf16" and args.device == "cpu" and not cpu_bf16():
+            print("--matmul bf16: this CPU has neither amx_bf16 nor avx512_bf16, so the learner's matmuls stay exact "
+                  "fp32 here and run no faster", file=sys.stderr, flush=True)
         self.start = time.time() - self.wall_time
         self.rate, self.last_line = RecentRate(steps), time.monotonic()
 
@@ -454,7 +484,8 @@ class Run:
         space = env.action_space
         config = dict(vars(self.args), algo=self.algo, obs_dim=self.meta["obs_dim"], act_dim=self.meta["act_dim"],
                       action_low=space.low.tolist(), action_high=space.high.tolist(),
-                      episode_limit=env.spec.max_episode_steps, versions=versions(), machine=machine(), **extra)
+                      episode_limit=env.spec.max_episode_steps, versions=versions(), machine=machine(),
+                      cpu_bf16=cpu_bf16(), **extra)
         for k in ("resume", "run_dir"):
             config.pop(k, None)
         code = provenance()

@@ -20,7 +20,12 @@ plain TD3 learner.
 
 On the CPU, call torch.set_flush_denormal(True) before torch starts its threads, as bel.py does
 (plumbing.set_threads): Adam's moments decay into subnormal floats, which slow the update by up to 12%.
+
+`matmul="bf16"` runs the matmuls of `train` (forward and backward, online and target networks) with
+bf16 inputs summed in fp32, on CPUs with bf16 matrix units (amx_bf16, avx512_bf16); elsewhere they
+stay exact fp32. On CUDA it means TF32. Weights, Adam's moments, targets and losses are fp32 always.
 """
+import contextlib
 import copy
 import math
 
@@ -124,6 +129,27 @@ class ReplayBuffer:
         return torch.split(rows, self.columns, dim=-1)
 
 
+MATMULS = ("fp32", "bf16")
+
+
+@contextlib.contextmanager
+def matmul_precision(matmul, device="cpu"):
+    """fp32 matmuls inside this block with bf16 inputs (oneDNN, CPU) or TF32 (CUDA), if `matmul` is
+    "bf16"; the setting before it is restored on exit, so nothing outside the block changes."""
+    # oneDNN's fp32-precision flag, not autocast: the tensors stay fp32, so there are no casts or bf16
+    # copies to make, and on an AMX Xeon the 256-256 update at 2 threads ran 1.70x fp32's, autocast 1.54x.
+    if matmul == "fp32":
+        yield
+        return
+    backend = torch.backends.cuda.matmul if torch.device(device).type == "cuda" else torch.backends.mkldnn.matmul
+    before = backend.fp32_precision
+    backend.fp32_precision = "tf32" if backend is torch.backends.cuda.matmul else "bf16"
+    try:
+        yield
+    finally:
+        backend.fp32_precision = before
+
+
 def linears(actor):
     return [m for m in actor.modules() if isinstance(m, nn.Linear)]
 
@@ -137,7 +163,10 @@ class TD3:
 
     def __init__(self, obs_dim, act_dim, action_low, action_high, hidden=(256, 256), *, n=1, lr=1e-3,
                  gamma=0.99, tau=0.005, policy_noise=0.2, noise_clip=0.5, policy_delay=1,
-                 batch_size=256, device="cpu"):
+                 batch_size=256, matmul="fp32", device="cpu"):
+        if matmul not in MATMULS:
+            raise ValueError(f"matmul must be one of {MATMULS}, got {matmul!r}")
+        self.matmul = matmul
         self.n, self.obs_dim, self.act_dim, self.hidden = n, obs_dim, act_dim, tuple(hidden)
         self.lr, self.gamma, self.tau, self.batch_size, self.device = lr, gamma, tau, batch_size, device
         # Target-policy noise std and clip in action units: numbers, or one per action dimension.
@@ -191,16 +220,20 @@ class TD3:
         self.actor_target.load_state_dict(self.actor.state_dict())
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=self.lr, fused=True)
 
+    def target(self, reward, next_obs, terminated, noise):
+        """Eq. 3's target y = r + gamma (1 - terminated) min_j Q'_j(s', clip(pi'(s') + noise)), [n, batch, 1],
+        with noise ~ N(0, 1) [n, batch, act_dim] scaled and clipped here (TD3's target-policy smoothing)."""
+        with torch.no_grad():
+            noise = torch.clamp(noise * self.policy_noise, -self.noise_clip, self.noise_clip)
+            next_action = torch.clamp(self.pi(self.actor_target, next_obs) + noise, self.low, self.high)
+            return reward + self.gamma * (1 - terminated) * self.q(self.critic_target, next_obs, next_action).amin(0)
+
     def update(self, batch, noise, actor_loss=None):
         """One TD3 step of every member: batch = (s, a, r, s', terminated), each [n, batch, ...],
         noise ~ N(0, 1) [n, batch, act_dim] for the target action. Returns the members' critic and
         actor losses, [n] each (the actor's None on a delayed step)."""
         obs, action, reward, next_obs, terminated = batch
-        # Critic, eq. 3: y = r + gamma (1 - terminated) min_j Q'_j(s', clip(pi'(s') + noise)).
-        with torch.no_grad():
-            noise = torch.clamp(noise * self.policy_noise, -self.noise_clip, self.noise_clip)
-            next_action = torch.clamp(self.pi(self.actor_target, next_obs) + noise, self.low, self.high)
-            y = reward + self.gamma * (1 - terminated) * self.q(self.critic_target, next_obs, next_action).amin(0)
+        y = self.target(reward, next_obs, terminated, noise)
         critic_loss = (self.q(self.critic, obs, action) - y).pow(2).mean((2, 3)).sum(0)  # MSE of Q1 + Q2
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.sum().backward()
@@ -230,16 +263,17 @@ class TD3:
         """
         sums = torch.zeros(2, self.n, device=self.device)
         n_actor = 0
-        for step in range(1, n_steps + 1):
-            batch = buffer.sample((self.n, self.batch_size), generator)
-            noise = torch.randn(batch[1].shape, generator=generator, device=self.device)
-            critic_loss, loss = self.update(batch, noise, actor_loss)
-            sums[0] += critic_loss
-            if loss is not None:
-                sums[1] += loss
-                n_actor += 1
-            if progress is not None:
-                progress(step)
+        with matmul_precision(self.matmul, self.device):
+            for step in range(1, n_steps + 1):
+                batch = buffer.sample((self.n, self.batch_size), generator)
+                noise = torch.randn(batch[1].shape, generator=generator, device=self.device)
+                critic_loss, loss = self.update(batch, noise, actor_loss)
+                sums[0] += critic_loss
+                if loss is not None:
+                    sums[1] += loss
+                    n_actor += 1
+                if progress is not None:
+                    progress(step)
         means = (sums / torch.tensor([[max(n_steps, 1)], [max(n_actor, 1)]], device=self.device)).tolist()
         return {"critic_loss": means[0], "actor_loss": means[1]}
 

@@ -14,8 +14,9 @@ import time
 
 import torch
 
-from plumbing import (Run, UsageError, add_noise_args, add_run_dir_args, check_args, cli, env_rng, make_env,
-                      noisy_action, parser, positive_ints, quiet_known_warnings, random_action, resume_args, set_threads, stream_seeds)
+from plumbing import (Run, UsageError, add_matmul_arg, add_noise_args, add_run_dir_args, check_args, cli, env_rng,
+                      make_env, noisy_action, parser, positive_ints, quiet_known_warnings, random_action, resume_args,
+                      set_threads, stream_seeds)
 from td3 import TD3, ReplayBuffer
 
 
@@ -35,6 +36,7 @@ def build_parser():
     p.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
     p.add_argument("--threads", type=int, default=None, help="torch threads; torch's default if not given")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="where the learner and its buffer live")
+    add_matmul_arg(p)
     add_run_dir_args(p)
     return p
 
@@ -69,7 +71,7 @@ def train(args):
     train_gen = gen if args.device == "cpu" else torch.Generator(args.device).manual_seed(train_seed)
     agent = TD3(env.observation_space.shape[0], space.shape[0], space.low, space.high, args.hidden, lr=args.lr,
                 policy_delay=args.policy_delay, policy_noise=noise["policy"], noise_clip=noise["clip"],
-                batch_size=args.batch_size, device=args.device)
+                batch_size=args.batch_size, matmul=args.matmul, device=args.device)
     buffer = ReplayBuffer(env.observation_space.shape[0], space.shape[0], min(args.total_steps, 1_000_000), args.device)
     expl_std = torch.as_tensor(noise["exploration"], dtype=torch.float32)
     obs = env.reset(seed=env_seed)[0]

@@ -13,10 +13,12 @@ checkpoints and exact resume, bad input.
 """
 import argparse
 import collections
+import contextlib
 import copy
 import csv
 import errno
 import functools
+import io
 import json
 import math
 import os
@@ -2365,6 +2367,141 @@ def test_play_video_writes_a_gif_or_says_why(first_run, tmp_path):
         assert gif.read_bytes()[:4] == b"GIF8" and "(10 frames)" in proc.stdout
     else:
         assert proc.returncode == 2 and "cannot render offscreen" in proc.stderr and "Traceback" not in proc.stderr
+
+
+# ------------------------------------------------------------------------------------------------
+# --matmul bf16: the learner's update only; exact fp32 everywhere else
+# ------------------------------------------------------------------------------------------------
+
+def fp32_precision():
+    return torch.backends.mkldnn.matmul.fp32_precision
+
+
+def spy(seen, name, fn):
+    """fn, recording the matmul precision in force at each call under seen[name]."""
+    def wrapped(*a, **k):
+        seen.setdefault(name, set()).add(fp32_precision())
+        return fn(*a, **k)
+    return wrapped
+
+
+@pytest.fixture(scope="module")
+def bf16_run(tmp_path_factory):
+    """A tiny BEL run with --matmul bf16, with the precision in force at each step of the loop
+    (taken from the flag itself, so on any CPU) and what the run printed to stderr."""
+    seen, patch = {}, pytest.MonkeyPatch()
+    for module, name in [(td3.TD3, "update"), (bel, "brp"), (bel, "sensitivity"), (bel, "divergence"),
+                         (bel, "recombine"), (bel, "rollout"), (plumbing, "evaluate")]:
+        patch.setattr(module, name, spy(seen, name, getattr(module, name)))
+    before, err = fp32_precision(), io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            run_dir = tiny_run(tmp_path_factory.mktemp("bf16"), "--matmul", "bf16")
+    finally:
+        patch.undo()
+    return run_dir, seen, before, err.getvalue()
+
+
+def test_matmul_bf16_is_scoped_to_the_learners_update(bf16_run):
+    """With --matmul bf16 every TD3 update runs with oneDNN's bf16 matmuls, and BRP (eq. 5 and its
+    search), the logged divergences, recombination, roll-outs and evaluation under the setting the
+    process had before, which is left as it was."""
+    _, seen, before, _ = bf16_run
+    assert before != "bf16" and fp32_precision() == before
+    assert set(seen) == {"update", "brp", "sensitivity", "divergence", "recombine", "rollout", "evaluate"}
+    assert seen.pop("update") == {"bf16"}
+    assert all(v == {before} for v in seen.values()), seen
+
+
+def test_brp_under_matmul_bf16_puts_every_offspring_within_eps(bf16_run):
+    """BRP's divergences (measured in fp32, as the test above shows) are within eps of their targets."""
+    rows = [r for r in read_rows(bf16_run[0], "population.csv") if r["brp_target"]]
+    assert len(rows) >= 4
+    assert all(abs(float(r["brp_divergence"]) - float(r["brp_target"])) <= 5e-3 for r in rows)
+
+
+def test_same_seed_twice_with_matmul_bf16_gives_the_same_run(bf16_run, tmp_path):
+    again = tiny_run(tmp_path, "--matmul", "bf16")
+    for name in ("eval.csv", "population.csv", "generations.csv"):
+        assert read_rows(again, name) == read_rows(bf16_run[0], name)
+    assert all(torch.equal(a, b) for a, b in zip(load_center(again)[0].state_dict().values(),
+                                                  load_center(bf16_run[0])[0].state_dict().values()))
+
+
+def test_config_records_the_matmul_and_the_cpus_bf16_units(bf16_run, first_run):
+    """config.json has matmul and cpu_bf16 (amx_bf16 or avx512_bf16 among /proc/cpuinfo's flags);
+    where the CPU has neither, a bf16 run says in one line that it is no faster here."""
+    flags = set(open("/proc/cpuinfo").read().split()) if os.path.exists("/proc/cpuinfo") else set()
+    has_bf16 = bool(flags & {"amx_bf16", "avx512_bf16"})
+    run_dir, _, _, err = bf16_run
+    assert json.load(open(os.path.join(run_dir, "config.json")))["matmul"] == "bf16"
+    cfg = json.load(open(os.path.join(first_run, "config.json")))
+    assert cfg["matmul"] == "fp32" and cfg["cpu_bf16"] is has_bf16
+    notes = [line for line in err.splitlines() if "--matmul bf16" in line]
+    assert len(notes) == (0 if has_bf16 else 1) and all("no faster" in line for line in notes)
+
+
+def test_resume_keeps_the_runs_matmul(checkpointed_runs, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        bel.main(["--resume", checkpointed_runs[0], "--matmul", "bf16"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and len(err) == 1 and "made with --matmul fp32" in err[0]
+
+
+def test_matmul_precision_is_restored_after_train_even_when_it_fails():
+    """TD3.train(matmul="bf16") leaves the process's setting as it found it, after a failing
+    actor loss too, and an fp32 learner trained after it equals one trained before it, bit for bit."""
+    def learner(matmul):
+        torch.manual_seed(0)
+        return td3.TD3(OBS, ACT, LOW, HIGH, (8, 8), n=2, batch_size=8, matmul=matmul)
+
+    buf = td3.ReplayBuffer(OBS, ACT, 16)
+    buf.extend(td3.transition_rows(*zip(*make_transitions([0, 1, 0, 0, 1, 0], 2))))
+    before = fp32_precision()
+    assert before != "bf16"
+    first = learner("fp32")
+    first.train(buf, 5, generator=torch.Generator().manual_seed(1))
+    inside = []
+    learner("bf16").train(buf, 5, lambda q1, pi, obs: inside.append(fp32_precision()) or -q1.mean((1, 2)),
+                          torch.Generator().manual_seed(1))
+    assert inside == ["bf16"] * 5 and fp32_precision() == before
+
+    def failing(q1, pi, obs):
+        raise ValueError("a failing actor loss")
+    with pytest.raises(ValueError):
+        learner("bf16").train(buf, 1, failing)
+    assert fp32_precision() == before
+    again = learner("fp32")
+    again.train(buf, 5, generator=torch.Generator().manual_seed(1))
+    assert all(torch.equal(p, q) for p, q in zip(first.online, again.online))
+
+
+def test_bench_precision_and_numerics_run_on_a_saved_state(first_run):
+    """bench.py --precision --quick: fp32 and bf16 rows with their ratio at each thread count;
+    numerics.py on a run's checkpoint: every loss and layer, and the drift of two fp32 learners on
+    one minibatch stream is exactly 0, on two streams above 0. Where bf16 is not in effect its
+    errors are exactly 0 and its cosines 1; where it is, its errors lie in (0, 5%)."""
+    proc = subprocess.run([sys.executable, "bench.py", "--precision", "--quick"], cwd=HERE, capture_output=True,
+                          text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = re.findall(r"^\| 64-64 \| (\d+) \| (\d+) \| (\d+) \| ([\d.]+)x \|$", proc.stdout, re.M)
+    assert [int(r[0]) for r in rows] == sorted({1, min(2, os.cpu_count()), os.cpu_count()}), proc.stdout
+    proc = subprocess.run([sys.executable, "numerics.py", "--state", first_run, "--batches", "2", "--updates", "20",
+                           "--threads", "1"], cwd=HERE, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = proc.stdout
+    errors = dict(re.findall(r"^\| (Q|y|critic loss|actor loss) \| ([\d.e+-]+) \|", out, re.M))
+    cosines = re.findall(r"^\| (?:actor|critic) layer \d (?:weight|bias) \| ([\d.]+) \|", out, re.M)
+    assert set(errors) == {"Q", "y", "critic loss", "actor loss"} and len(cosines) == 12
+    drift = {label: [float(v) for v in values.split(" | ")] for label, values in
+             re.findall(r"^\| (fp32 / \w+, [\w ]+) \| (.+) \|$", out, re.M)}
+    assert drift["fp32 / fp32, same minibatch stream"] == [0.0, 0.0]
+    assert all(v > 0 for v in drift["fp32 / fp32, another minibatch stream"])
+    if plumbing.bf16_in_effect():
+        assert all(0 < float(e) < 0.05 for e in errors.values()), out
+    else:
+        assert all(float(e) == 0 for e in errors.values()) and all(float(c) == 1 for c in cosines), out
+        assert drift["fp32 / bf16, same minibatch stream"] == [0.0, 0.0]
 
 
 # ------------------------------------------------------------------------------------------------
