@@ -2549,6 +2549,26 @@ def test_cuda_update_equals_the_cpu_update():
 
 @pytest.mark.cuda
 @cuda
+def test_cuda_matmul_bf16_is_tf32_in_the_update_only():
+    """On CUDA, --matmul bf16 means TF32 inside TD3.train and leaves the flag as it was after it; the
+    losses of 20 updates stay within 5% of fp32's from the same state and minibatch stream."""
+    before, seen = torch.backends.cuda.matmul.fp32_precision, []
+    buf = td3.ReplayBuffer(OBS, ACT, 16, "cuda")
+    buf.extend(td3.transition_rows(*zip(*make_transitions([0, 1, 0, 0, 1, 0], 2))))
+    losses = {}
+    for matmul in td3.MATMULS:
+        torch.manual_seed(0)
+        agent = td3.TD3(OBS, ACT, LOW, HIGH, (64, 64), n=3, batch_size=8, matmul=matmul, device="cuda")
+        actor_loss = (lambda q1, pi, obs: seen.append(torch.backends.cuda.matmul.fp32_precision) or -q1.mean((1, 2)))
+        losses[matmul] = agent.train(buf, 20, actor_loss if matmul == "bf16" else None,
+                                     torch.Generator("cuda").manual_seed(0))
+    assert seen == ["tf32"] * 20 and torch.backends.cuda.matmul.fp32_precision == before
+    for k in ("critic_loss", "actor_loss"):
+        torch.testing.assert_close(torch.tensor(losses["bf16"][k]), torch.tensor(losses["fp32"][k]), rtol=5e-2, atol=1e-3)
+
+
+@pytest.mark.cuda
+@cuda
 def test_cuda_train_makes_no_host_synchronisation_per_step():
     """TD3.train on the GPU waits for the device only at its end: 30 steps of eq. 8 training make
     as many synchronising calls as 1 step (counted by torch.cuda.set_sync_debug_mode)."""
