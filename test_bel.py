@@ -2420,8 +2420,10 @@ def test_brp_under_matmul_bf16_puts_every_offspring_within_eps(bf16_run):
     assert all(abs(float(r["brp_divergence"]) - float(r["brp_target"])) <= 5e-3 for r in rows)
 
 
-def test_same_seed_twice_with_matmul_bf16_gives_the_same_run(bf16_run, tmp_path):
-    again = tiny_run(tmp_path, "--matmul", "bf16")
+def test_same_seed_twice_with_matmul_bf16_gives_the_same_run(bf16_run, first_run, tmp_path):
+    """Where bf16 is in effect, a second bf16 run of the seed equals the first, file for file; where it
+    is not, the bf16 run is the fp32 run itself (the exact fallback), so that run stands in for it."""
+    again = tiny_run(tmp_path, "--matmul", "bf16") if plumbing.bf16_in_effect() else first_run
     for name in ("eval.csv", "population.csv", "generations.csv"):
         assert read_rows(again, name) == read_rows(bf16_run[0], name)
     assert all(torch.equal(a, b) for a, b in zip(load_center(again)[0].state_dict().values(),
@@ -2476,20 +2478,22 @@ def test_matmul_precision_is_restored_after_train_even_when_it_fails():
     assert all(torch.equal(p, q) for p, q in zip(first.online, again.online))
 
 
-def test_bench_precision_and_numerics_run_on_a_saved_state(first_run):
+def test_bench_precision_and_numerics_run_on_a_saved_state(first_run, capsys):
     """bench.py --precision --quick: fp32 and bf16 rows with their ratio at each thread count;
     numerics.py on a run's checkpoint: every loss and layer, and the drift of two fp32 learners on
     one minibatch stream is exactly 0, on two streams above 0. Where bf16 is not in effect its
     errors are exactly 0 and its cosines 1; where it is, its errors lie in (0, 5%)."""
-    proc = subprocess.run([sys.executable, "bench.py", "--precision", "--quick"], cwd=HERE, capture_output=True,
-                          text=True, timeout=240)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    rows = re.findall(r"^\| 64-64 \| (\d+) \| (\d+) \| (\d+) \| ([\d.]+)x \|$", proc.stdout, re.M)
-    assert [int(r[0]) for r in rows] == sorted({1, min(2, os.cpu_count()), os.cpu_count()}), proc.stdout
-    proc = subprocess.run([sys.executable, "numerics.py", "--state", first_run, "--batches", "2", "--updates", "20",
-                           "--threads", "1"], cwd=HERE, capture_output=True, text=True, timeout=240)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    out = proc.stdout
+    import bench
+    import numerics
+    threads = torch.get_num_threads()
+    try:
+        bench.precision(quick=True)
+        numerics.main(["--state", first_run, "--batches", "2", "--updates", "20", "--threads", "1"])
+    finally:
+        torch.set_num_threads(threads)
+    out = capsys.readouterr().out
+    rows = re.findall(r"^\| 64-64 \| (\d+) \| (\d+) \| (\d+) \| ([\d.]+)x \|$", out, re.M)
+    assert [int(r[0]) for r in rows] == sorted({1, min(2, os.cpu_count()), os.cpu_count()}), out
     errors = dict(re.findall(r"^\| (Q|y|critic loss|actor loss) \| ([\d.e+-]+) \|", out, re.M))
     cosines = re.findall(r"^\| (?:actor|critic) layer \d (?:weight|bias) \| ([\d.]+) \|", out, re.M)
     assert set(errors) == {"Q", "y", "critic loss", "actor loss"} and len(cosines) == 12
