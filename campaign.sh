@@ -4,30 +4,51 @@
 #
 #     mkdir -p ~/bel-campaign && nohup bash campaign.sh ~/bel-campaign >> ~/bel-campaign/campaign.log 2>&1 &
 #
-# It runs from a clone of this checkout's commit (CAMPAIGN/code-<commit>), so that every run's
-# config.json names a commit without uncommitted changes. Two cores: 1-thread runs at 64-64, two
-# side by side (bench.py --scaling: the faster way there), a short third one beside them at first. Items a-d (results/, made with eq. 6's literal
-# step) are complete; their sweep commands are in the README.
+# It runs from clones of a commit (CAMPAIGN/code-<commit>), so that every run's config.json names a
+# commit without uncommitted changes. Two cores: two lanes of 1-thread runs at 64-64 side by side
+# (bench.py --scaling: the faster way there), each lane one sweep after another. Items a-d
+# (results/, made with eq. 6's literal step) are complete; their sweep commands are in the README.
 set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
 out=${1:?usage: bash campaign.sh CAMPAIGN_FOLDER}
 mkdir -p "$out"
 out=$(cd "$out" && pwd)
-code="$out/code-$(git -C "$here" rev-parse --short HEAD)"
-[ -d "$code" ] || git clone -q "$here" "$code"
-cd "$code"
+clone() {  # clone COMMIT: CAMPAIGN/code-COMMIT, checked out at COMMIT
+    local dir="$out/code-$1"
+    [ -d "$dir" ] || { git clone -q "$here" "$dir" && git -C "$dir" checkout -q "$1"; }
+    echo "$dir"
+}
+code=$(clone "$(git -C "$here" rev-parse --short HEAD)")
+screens=$(clone 764bcf7)  # the commit the screens started at: all six runs name it
+echo "$(date -u '+%F %T') campaign from $code (screens from $screens)"
 every="--eval-every 10000 --eval-episodes 10"
-echo "$(date -u '+%F %T') campaign from $code"
 # Screens of BRP's bounded step: 64-64, 300k env steps, seeds 0-2, BEL on Walker2d-v4 (against the
-# committed bel-no-brp) and on HalfCheetah-v4 (against the committed td3-ensemble), one seed of each
-# env at a time; beside them, the first 50k of a control, whose rows the bounded step must not change.
+# committed bel-no-brp) and HalfCheetah-v4 (against the committed td3-ensemble); and the first 50k of
+# a control, whose rows the bounded step must not change.
 screen="--seeds 0-2 --algos bel --out $out/screens-64-300k --threads 1 --total-steps 300000 --hidden 64,64 $every"
-python sweep.py --envs Walker2d-v4 $screen & walker=$!
-python sweep.py --envs HalfCheetah-v4 $screen & cheetah=$!
-python sweep.py --envs Walker2d-v4 --seeds 0 --algos bel-no-brp --out "$out/control-50k" --threads 1 \
-    --total-steps 50000 --hidden 64,64 $every
+# Then the bounded-BRP campaign at 64-64: Figure 3's arms that use BRP again at 100k (g), then BEL at
+# 1M (f). Their controls (bel-no-brp, td3-ensemble, td3) are committed and unchanged.
+fig3="--seeds 0-2 --total-steps 100000 --hidden 64,64 --eval-every 5000 --eval-episodes 5 --threads 1"
+f="--seeds 0-2 --algos bel --out $out/bounded-64-1m --threads 1 --total-steps 1000000 --hidden 64,64 $every"
+lane1() {
+    (cd "$screens" && python sweep.py --envs Walker2d-v4 $screen \
+        && python sweep.py --envs Walker2d-v4 --seeds 0 --algos bel-no-brp --out "$out/control-50k" --threads 1 \
+            --total-steps 50000 --hidden 64,64 $every)
+    cd "$code"
+    python sweep.py --envs Walker2d-v4 --algos bel --out "$out/figure3a-bounded" $fig3
+    python sweep.py --envs DelayedHalfCheetah-v4 --algos bel --out "$out/figure3bc-bounded" $fig3
+    python sweep.py --envs Walker2d-v4 $f
+}
+lane2() {
+    (cd "$screens" && python sweep.py --envs HalfCheetah-v4 $screen)
+    cd "$code"
+    python sweep.py --envs DelayedHalfCheetah-v4 --algos bel-no-btt,bel-distill --out "$out/figure3bc-bounded" $fig3
+    python sweep.py --envs HalfCheetah-v4 $f
+}
+lane1 & one=$!
+lane2 & two=$!
 failed=0
-wait "$walker" || failed=1
-wait "$cheetah" || failed=1
-[ "$failed" = 0 ] || { echo "$(date -u '+%F %T') a screen failed: see its run folder's error and submitit logs"; exit 1; }
+wait "$one" || failed=1
+wait "$two" || failed=1
+[ "$failed" = 0 ] || { echo "$(date -u '+%F %T') a sweep failed: see its run folder's error and submitit logs"; exit 1; }
 echo "$(date -u '+%F %T') campaign done"
