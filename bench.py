@@ -199,13 +199,13 @@ def bench_throughput(rows, hidden, batch, n_updates, repeats, n=5, matmul="fp32"
     return {c: (statistics.median(r), statistics.median(x / b for x, b in zip(r, base))) for c, r in rates.items()}
 
 
-def bench_cuda(rows, hidden, batch, n_updates, repeats, n=5):
+def bench_cuda(rows, hidden, batch, n_updates, repeats, n=5, matmul="fp32"):
     """On the GPU: the population's learner updates per second (as item 3), and microseconds per
     batch-1 actor forward (a roll-out step) on the GPU and on a CPU copy."""
     buffer = ReplayBuffer(OBS, ACT, len(rows), "cuda")
     buffer.extend(rows)
     torch.manual_seed(0)
-    learner = TD3(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden, n=n, batch_size=batch, device="cuda")
+    learner = TD3(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden, n=n, batch_size=batch, matmul=matmul, device="cuda")
     center = Actor(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden)
     loss = btt_loss(copy.deepcopy(center).cuda(), [(i + 0.5) / n for i in range(n)], 0.1, 1.0)
     gen = torch.Generator("cuda").manual_seed(0)
@@ -499,7 +499,7 @@ def main():
     t_brp, within = bench_brp(rows, (256, 256), repeats=3 if quick else 20)
     k, repeats = (20, 1) if quick else (300, 7)
     thr = {size: bench_throughput(rows, size, batch, k, repeats, matmul=matmul) for size in sizes}
-    cuda = bench_cuda(rows, hidden, batch, k, repeats) if torch.cuda.is_available() else None
+    cuda = bench_cuda(rows, hidden, batch, k, repeats, matmul=matmul) if torch.cuda.is_available() else None
     wall, in_updates = quiet(bench_run, run_argv) if quick else bench_run(run_argv)
     outside = 1 - in_updates / wall
     outside_per_step = (wall - in_updates) / int(run_argv[run_argv.index("--total-steps") + 1])

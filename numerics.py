@@ -5,16 +5,16 @@
 
 a. one update on one minibatch, fp32 and bf16 from the same state: the relative error of Q (both
    heads), of eq. 3's target y and of each loss, and the cosine between the fp32 and the bf16
-   gradient of each layer; median and worst over --batches minibatches;
-b. --updates updates from the state in fp32 and in bf16 on the same minibatch stream: how far the
+   gradient of each layer; median and worst over --batches minibatches. The actor's loss and
+   gradients follow each arm's own critic step, so they carry that step's difference too;
+b. --updates updates from the state in fp32 and in bf16 on the same random stream: how far the
    two actors' actions drift apart (eq. 7 on 2,000 buffer states), beside two fp32 learners that
-   differ only in their minibatch stream (the spread every run lives with) and two fp32 learners
-   on the same stream (0: the update is deterministic).
+   differ only in their random stream (minibatches and target noise: the spread every run lives
+   with) and two fp32 learners on the same stream (0: the update is deterministic).
 DIR is a td3_baseline.py or bel.py run folder with a checkpoint.pt; its learner is rebuilt from its
 config.json (bel.py's with eq. 8 against its center). Where the CPU has no bf16 matrix units,
 --matmul bf16 is exact fp32 and every row says so (errors 0, cosines 1).
 """
-import argparse
 import copy
 import os
 import statistics
@@ -33,7 +33,7 @@ def load_state(run_dir):
     cfg = plumbing.load_config(run_dir)
     path = os.path.join(run_dir, "checkpoint.pt")
     try:
-        ckpt = torch.load(path, weights_only=False)
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
         ckpt["learner"], ckpt["buffer"]
     except Exception as e:
         raise plumbing.UsageError(f"cannot read a learner from {path} ({type(e).__name__}: {e}); give a run folder "
@@ -48,13 +48,14 @@ def replay_buffer(cfg, ckpt):
     return buffer
 
 
-def rebuild(cfg, ckpt):
-    """The run's learner in its checkpointed state and its actor loss (eq. 8 against its center, or eq. 4)."""
+def rebuild(cfg, ckpt, matmul):
+    """The run's learner in its checkpointed state, with `matmul`, and its actor loss (eq. 8 against
+    its center, or eq. 4)."""
     noise = cfg["noise_in_action_units"]
     learner = TD3(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"],
                   n=cfg.get("n_offspring", 1), lr=cfg["lr"], gamma=cfg.get("gamma", 0.99), tau=cfg.get("tau", 0.005),
                   policy_noise=noise["policy"], noise_clip=noise["clip"], policy_delay=cfg.get("policy_delay", 1),
-                  batch_size=cfg["batch_size"])
+                  batch_size=cfg["batch_size"], matmul=matmul)
     learner.load_state_dict(copy.deepcopy(ckpt["learner"]))  # Adam's loaded moments would alias the checkpoint's
     learner.n_updates = learner.policy_delay - 1  # so that the next update steps the actor too
     targets = ckpt.get("generation", {}).get("btt_targets", [None])
@@ -74,7 +75,7 @@ def names(learner):
 
 def one_update(cfg, ckpt, matmul, batch, noise):
     """Q, y, the two losses and every online parameter's gradient of one update in `matmul`."""
-    learner, actor_loss = rebuild(cfg, ckpt)
+    learner, actor_loss = rebuild(cfg, ckpt, matmul)
     obs, action, reward, next_obs, terminated = batch
     with matmul_precision(matmul):
         with torch.no_grad():
@@ -91,7 +92,7 @@ def relative_error(low, exact):
 
 def single_update(cfg, ckpt, batches):
     """Item a: the table of one update's errors, over `batches` minibatches of the run's buffer."""
-    learner, buffer = rebuild(cfg, ckpt)[0], replay_buffer(cfg, ckpt)
+    learner, buffer = rebuild(cfg, ckpt, "fp32")[0], replay_buffer(cfg, ckpt)
     gen = torch.Generator().manual_seed(0)
     errors, cosines = {}, {}
     for _ in range(batches):
@@ -104,10 +105,10 @@ def single_update(cfg, ckpt, batches):
         for name, g, h in zip(names(learner), exact_grads, low_grads):
             cosines.setdefault(name, []).append(torch.nn.functional.cosine_similarity(g.flatten(), h.flatten(), 0).item())
     print(f"\na. one update from the state, fp32 against bf16 on the same minibatch ({batches} minibatches: median, worst)\n")
-    print("| quantity | relative error of bf16 | |\n|---|---|---|")
+    print("| quantity | relative error of bf16: median | worst |\n|---|---|---|")
     for k, v in errors.items():
         print(f"| {k} | {statistics.median(v):.2e} | {max(v):.2e} |")
-    print("\n| gradient | cosine fp32 / bf16 | |\n|---|---|---|")
+    print("\n| gradient | cosine fp32 / bf16: median | worst |\n|---|---|---|")
     for k, v in cosines.items():
         print(f"| {k} | {statistics.median(v):.6f} | {min(v):.6f} |", flush=True)
 
@@ -115,17 +116,16 @@ def single_update(cfg, ckpt, batches):
 def drift(cfg, ckpt, updates, states=2000):
     """Item b: eq. 7 between the actors of two learners trained from the state, at 10, 100, ... updates."""
     buffer = replay_buffer(cfg, ckpt)
-    held_out = buffer.sample(states, torch.Generator().manual_seed(1))[0]
-    pairs = {"fp32 / bf16, same minibatch stream": (("fp32", 10), ("bf16", 10)),
-             "fp32 / fp32, another minibatch stream": (("fp32", 10), ("fp32", 11)),
-             "fp32 / fp32, same minibatch stream": (("fp32", 10), ("fp32", 10))}
+    on = buffer.sample(states, torch.Generator().manual_seed(1))[0]
+    pairs = {"fp32 / bf16, same random stream": (("fp32", 10), ("bf16", 10)),
+             "fp32 / fp32, another random stream": (("fp32", 10), ("fp32", 11)),
+             "fp32 / fp32, same random stream": (("fp32", 10), ("fp32", 10))}
     marks = [k for k in (10, 100, 1000, 10000) if k < updates] + [updates]
     rows = {}
     for label, arms in pairs.items():
         learners = []
         for matmul, seed in arms:
-            learner, actor_loss = rebuild(cfg, ckpt)
-            learner.matmul = matmul
+            learner, actor_loss = rebuild(cfg, ckpt, matmul)
             learners.append((learner, actor_loss, torch.Generator().manual_seed(seed)))
         done, rows[label] = 0, []
         for mark in marks:
@@ -133,7 +133,7 @@ def drift(cfg, ckpt, updates, states=2000):
                 learner.train(buffer, mark - done, actor_loss, gen)
             done = mark
             with torch.no_grad():
-                a, b = (learner.pi(learner.actor, held_out.expand(learner.n, -1, -1)) for learner, _, _ in learners)
+                a, b = (learner.pi(learner.actor, on.expand(learner.n, -1, -1)) for learner, _, _ in learners)
             rows[label].append(divergence(a, b).mean().item())
     print(f"\nb. eq. 7 between two learners' actions on {states} buffer states after k updates from the state "
           f"(mean over members)\n")
@@ -148,27 +148,34 @@ def make_state(run_dir, threads):
     td3_baseline.main(argv + (["--threads", str(threads)] if threads else []))
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def build_parser():
+    p = plumbing.parser("numerics.py", __doc__.split("\n")[0])
     p.add_argument("--state", metavar="RUN_DIR", help="a run folder with a checkpoint.pt (td3_baseline.py or bel.py)")
     p.add_argument("--make-state", metavar="RUN_DIR", help="first make the state: a TD3 run to 100k env steps here")
     p.add_argument("--batches", type=int, default=20, help="minibatches for item a")
     p.add_argument("--updates", type=int, default=1000, help="updates for item b")
-    p.add_argument("--threads", type=int, default=None, help="torch threads; all cores if not given")
-    args = p.parse_args(argv)
-    plumbing.quiet_known_warnings()
+    p.add_argument("--threads", type=int, default=None, help="torch threads (all cores if not given; --make-state: torch's default)")
+    return p
+
+
+def numerics(args):
     if args.make_state:
         return make_state(args.make_state, args.threads)
     if not args.state:
-        p.error("give --state RUN_DIR, or --make-state RUN_DIR first")
+        raise plumbing.UsageError("give --state RUN_DIR, or --make-state RUN_DIR first")
     plumbing.set_threads(args.threads or os.cpu_count() or 1)
-    cfg, ckpt = plumbing.cli("numerics.py", load_state, args.state)
+    cfg, ckpt = load_state(args.state)
     effect = "bf16 matmuls in effect" if plumbing.bf16_in_effect() else \
         "no bf16 matrix units on this CPU: --matmul bf16 is exact fp32 here"
     print(f"machine: {plumbing.machine()['cpu']}, torch {torch.__version__}; {effect}; state: {args.state} "
           f"({cfg['algo']}, {'-'.join(map(str, cfg['hidden']))}, {ckpt['counters']['env_steps']} env steps)")
     single_update(cfg, ckpt, args.batches)
     drift(cfg, ckpt, args.updates)
+
+
+def main(argv=None):
+    plumbing.quiet_known_warnings()
+    plumbing.cli("numerics.py", numerics, plumbing.cli("numerics.py", build_parser().parse_args, argv))
 
 
 if __name__ == "__main__":

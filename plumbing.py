@@ -288,13 +288,14 @@ def machine():
 
 
 def cpu_bf16():
-    """Whether this CPU has bf16 matrix instructions (amx_bf16 or avx512_bf16 in /proc/cpuinfo)."""
+    """Whether /proc/cpuinfo lists bf16 matrix instructions: amx_bf16 or avx512_bf16 among an x86
+    CPU's flags, bf16 among an ARM CPU's features. Torch decides for itself: see bf16_in_effect."""
     try:
         with open("/proc/cpuinfo") as f:
-            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith(("flags", "Features"))), [])
     except OSError:
         return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
+    return bool({"amx_bf16", "avx512_bf16", "bf16"} & set(flags))
 
 
 def bf16_in_effect():
@@ -474,9 +475,9 @@ class Run:
                               keep=(lambda r: int(r["generation"]) < gen) if args.resume else None) if population else None
         self.gen_log = CsvLog(os.path.join(self.dir, "generations.csv"), generations_header(len(args.hidden) + 1),
                               keep=(lambda r: int(r["generation"]) <= gen) if args.resume else None) if population else None
-        if args.matmul == "bf16" and args.device == "cpu" and not cpu_bf16():
-            print("--matmul bf16: this CPU has neither amx_bf16 nor avx512_bf16, so the learner's matmuls stay exact "
-                  "fp32 here and run no faster", file=sys.stderr, flush=True)
+        if args.matmul == "bf16" and args.device == "cpu" and not bf16_in_effect():
+            print("--matmul bf16: torch has no bf16 matmul for this CPU (it lacks amx_bf16 and avx512_bf16), so the "
+                  "learner's matmuls stay exact fp32 here and run no faster", file=sys.stderr, flush=True)
         self.start = time.time() - self.wall_time
         self.rate, self.last_line = RecentRate(steps), time.monotonic()
 
@@ -485,7 +486,7 @@ class Run:
         config = dict(vars(self.args), algo=self.algo, obs_dim=self.meta["obs_dim"], act_dim=self.meta["act_dim"],
                       action_low=space.low.tolist(), action_high=space.high.tolist(),
                       episode_limit=env.spec.max_episode_steps, versions=versions(), machine=machine(),
-                      cpu_bf16=cpu_bf16(), **extra)
+                      cpu_bf16=cpu_bf16(), bf16_in_effect=bf16_in_effect(), **extra)
         for k in ("resume", "run_dir"):
             config.pop(k, None)
         code = provenance()
@@ -501,7 +502,8 @@ class Run:
         config = load_config(self.dir)
         if code == config.get("git") and here == config.get("machine"):
             return
-        config.setdefault("resumed_with", []).append({**(code or {}), "machine": here, "env_steps": self.env_steps})
+        config.setdefault("resumed_with", []).append({**(code or {}), "machine": here, "bf16_in_effect": bf16_in_effect(),
+                                                      "env_steps": self.env_steps})
         self.save_config(config)
 
     def save_config(self, config):

@@ -21,9 +21,10 @@ plain TD3 learner.
 On the CPU, call torch.set_flush_denormal(True) before torch starts its threads, as bel.py does
 (plumbing.set_threads): Adam's moments decay into subnormal floats, which slow the update by up to 12%.
 
-`matmul="bf16"` runs the matmuls of `train` (forward and backward, online and target networks) with
-bf16 inputs summed in fp32, on CPUs with bf16 matrix units (amx_bf16, avx512_bf16); elsewhere they
-stay exact fp32. On CUDA it means TF32. Weights, Adam's moments, targets and losses are fp32 always.
+`matmul="bf16"` runs the matmuls of `train` (forward and backward: online and target networks, and
+the center's forward in eq. 8) with bf16 inputs summed in fp32, on CPUs with bf16 matrix units
+(amx_bf16, avx512_bf16); elsewhere they stay exact fp32. On CUDA it means TF32. Weights, Adam's
+moments, targets and losses are held in fp32 always.
 """
 import contextlib
 import copy
@@ -136,8 +137,8 @@ MATMULS = ("fp32", "bf16")
 def matmul_precision(matmul, device="cpu"):
     """fp32 matmuls inside this block with bf16 inputs (oneDNN, CPU) or TF32 (CUDA), if `matmul` is
     "bf16"; the setting before it is restored on exit, so nothing outside the block changes."""
-    # oneDNN's fp32-precision flag, not autocast: the tensors stay fp32, so there are no casts or bf16
-    # copies to make, and on an AMX Xeon the 256-256 update at 2 threads ran 1.70x fp32's, autocast 1.54x.
+    # oneDNN's fp32-precision flag, not autocast: the tensors stay fp32 (no casts, no bf16 copies); measured once
+    # on an AMX Xeon, 256-256: 1.70x fp32's speed at 2 threads (autocast 1.54x), 1.66x at 1 (autocast 1.77x).
     if matmul == "fp32":
         yield
         return

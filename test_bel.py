@@ -2403,7 +2403,7 @@ def bf16_run(tmp_path_factory):
 
 
 def test_matmul_bf16_is_scoped_to_the_learners_update(bf16_run):
-    """With --matmul bf16 every TD3 update runs with oneDNN's bf16 matmuls, and BRP (eq. 5 and its
+    """With --matmul bf16 every TD3 update runs under oneDNN's bf16 flag, and BRP (eq. 5 and its
     search), the logged divergences, recombination, roll-outs and evaluation under the setting the
     process had before, which is left as it was."""
     _, seen, before, _ = bf16_run
@@ -2431,23 +2431,39 @@ def test_same_seed_twice_with_matmul_bf16_gives_the_same_run(bf16_run, first_run
 
 
 def test_config_records_the_matmul_and_the_cpus_bf16_units(bf16_run, first_run):
-    """config.json has matmul and cpu_bf16 (amx_bf16 or avx512_bf16 among /proc/cpuinfo's flags);
-    where the CPU has neither, a bf16 run says in one line that it is no faster here."""
+    """config.json has matmul, cpu_bf16 (amx_bf16, avx512_bf16 or an ARM CPU's bf16 in /proc/cpuinfo)
+    and bf16_in_effect (whether a bf16 product differs from fp32's here); where it is not in
+    effect, a bf16 run says in one line that it is no faster here."""
     flags = set(open("/proc/cpuinfo").read().split()) if os.path.exists("/proc/cpuinfo") else set()
-    has_bf16 = bool(flags & {"amx_bf16", "avx512_bf16"})
     run_dir, _, _, err = bf16_run
     assert json.load(open(os.path.join(run_dir, "config.json")))["matmul"] == "bf16"
     cfg = json.load(open(os.path.join(first_run, "config.json")))
-    assert cfg["matmul"] == "fp32" and cfg["cpu_bf16"] is has_bf16
+    assert cfg["matmul"] == "fp32" and cfg["cpu_bf16"] is bool(flags & {"amx_bf16", "avx512_bf16", "bf16"})
+    a, b = torch.ones(64, 64), torch.full((64, 64), 1 + 2 ** -10)  # 1 + 2^-10 rounds to 1 in bf16
+    with td3.matmul_precision("bf16"):
+        rounded = torch.equal(a @ b, torch.full((64, 64), 64.0))
+    assert cfg["bf16_in_effect"] is rounded
     notes = [line for line in err.splitlines() if "--matmul bf16" in line]
-    assert len(notes) == (0 if has_bf16 else 1) and all("no faster" in line for line in notes)
+    assert len(notes) == (0 if rounded else 1) and all("no faster" in line for line in notes)
 
 
-def test_resume_keeps_the_runs_matmul(checkpointed_runs, capsys):
+def test_resume_keeps_the_runs_matmul(checkpointed_runs, bf16_run, tmp_path, capsys):
+    """A resume takes the run's matmul (fp32 for a config.json from before the option); another
+    --matmul on --resume is one line and exit 2. sweep.py passes --matmul to both scripts."""
+    assert bel.parse_args(["--resume", bf16_run[0]]).matmul == "bf16"
+    old = tmp_path / "old"
+    old.mkdir()
+    cfg = json.load(open(os.path.join(checkpointed_runs[0], "config.json")))
+    json.dump({k: v for k, v in cfg.items() if k != "matmul"}, open(old / "config.json", "w"))
+    assert bel.parse_args(["--resume", str(old)]).matmul == "fp32"
     with pytest.raises(SystemExit) as exit_info:
         bel.main(["--resume", checkpointed_runs[0], "--matmul", "bf16"])
     err = capsys.readouterr().err.strip().splitlines()
     assert exit_info.value.code == 2 and len(err) == 1 and "made with --matmul fp32" in err[0]
+    import sweep
+    options = sweep.parse_args(["--envs", "HalfCheetah-v4", "--seeds", "0", "--algos", "bel,td3", "--out",
+                                str(tmp_path / "s"), "--matmul", "bf16"]).options
+    assert options == {"bel": ["--matmul", "bf16"], "td3_baseline": ["--matmul", "bf16"]}
 
 
 def test_matmul_precision_is_restored_after_train_even_when_it_fails():
@@ -2499,13 +2515,14 @@ def test_bench_precision_and_numerics_run_on_a_saved_state(first_run, capsys):
     assert set(errors) == {"Q", "y", "critic loss", "actor loss"} and len(cosines) == 12
     drift = {label: [float(v) for v in values.split(" | ")] for label, values in
              re.findall(r"^\| (fp32 / \w+, [\w ]+) \| (.+) \|$", out, re.M)}
-    assert drift["fp32 / fp32, same minibatch stream"] == [0.0, 0.0]
-    assert all(v > 0 for v in drift["fp32 / fp32, another minibatch stream"])
-    if plumbing.bf16_in_effect():
-        assert all(0 < float(e) < 0.05 for e in errors.values()), out
+    assert drift["fp32 / fp32, same random stream"] == [0.0, 0.0]
+    assert all(v > 0 for v in drift["fp32 / fp32, another random stream"])
+    if plumbing.bf16_in_effect():  # Q and y within 5%; the losses, small differences of such values, only move
+        assert 0 < float(errors["Q"]) < 0.05 and 0 < float(errors["y"]) < 0.05, out
+        assert all(0 < float(e) < math.inf for e in errors.values()), out
     else:
         assert all(float(e) == 0 for e in errors.values()) and all(float(c) == 1 for c in cosines), out
-        assert drift["fp32 / bf16, same minibatch stream"] == [0.0, 0.0]
+        assert drift["fp32 / bf16, same random stream"] == [0.0, 0.0]
 
 
 # ------------------------------------------------------------------------------------------------
