@@ -497,7 +497,7 @@ class Run:
     def note_resume(self):
         """A resume by other code or on another machine than the run's start is added to
         config.json's "resumed_with": the commit and whether its tree was dirty (where known), the
-        machine, and the env steps it took over at."""
+        machine, whether bf16 matmuls are in effect there, and the env steps it took over at."""
         code, here = provenance(), machine()
         config = load_config(self.dir)
         if code == config.get("git") and here == config.get("machine"):

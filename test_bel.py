@@ -1373,8 +1373,9 @@ def test_no_commit_outside_a_git_checkout_or_without_git(tmp_path, monkeypatch):
 
 
 def test_a_resume_by_other_code_is_recorded(checkpointed_runs, tmp_path, monkeypatch):
-    """--resume by code of another commit adds that commit, the machine and the env steps it took
-    over at to config.json's "resumed_with"; plot.py's table then names both commits."""
+    """--resume by code of another commit adds that commit, the machine, whether bf16 matmuls are in
+    effect there and the env steps it took over at to config.json's "resumed_with"; plot.py's table
+    then names both commits."""
     import plot
     run_dir = str(tmp_path / "run")
     shutil.copytree(checkpointed_runs[0], run_dir)
@@ -1384,7 +1385,8 @@ def test_a_resume_by_other_code_is_recorded(checkpointed_runs, tmp_path, monkeyp
     bel.main(["--resume", run_dir])
     cfg = load_center(run_dir)[1]
     assert cfg.get("git") == started
-    assert cfg["resumed_with"] == [{"commit": "f" * 40, "dirty": True, "machine": plumbing.machine(), "env_steps": at}]
+    assert cfg["resumed_with"] == [{"commit": "f" * 40, "dirty": True, "machine": plumbing.machine(),
+                                    "bf16_in_effect": plumbing.bf16_in_effect(), "env_steps": at}]
     row = plot.table(plot.group_runs([plot.load_run(run_dir)])).splitlines()[2]
     first = [started["commit"][:7] + ("+dirty" if started["dirty"] else "")] if started else []
     assert row.endswith("| " + ", ".join(first + ["fffffff+dirty"]) + " |")
