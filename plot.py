@@ -2,7 +2,7 @@
 (like Appendix Table 1), BTT's diversity picture (Appendix Figure 1(b)) and the center's largest
 weight against env steps (what BRP's step does to it).
 
-    python plot.py runs/* [--out results] [--weights-also OLDER_RUNS...]
+    python plot.py runs/* [--out results] [--until ENV_STEPS] [--weights-also OLDER_RUNS...]
 
 Runs are grouped by env and algorithm (config.json); curves are mean +- std over seeds. The
 markdown table needs nothing beyond numpy; the PNGs need matplotlib (pip install matplotlib).
@@ -55,8 +55,10 @@ def format_hours(seconds):
     return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
 
 
-def load_run(path):
-    """A run folder as a dict: env, algo, seed, eval grid steps and returns, population rows."""
+def load_run(path, until=None):
+    """A run folder as a dict: env, algo, seed, eval grid steps and returns, population rows. With
+    `until`, the run as it stood at that many env steps: its evaluations up to that grid step, and
+    the generations finished by then; the final center.pt is then not the run's, so it is left out."""
     try:
         with open(os.path.join(path, "config.json")) as f:
             cfg = json.load(f)
@@ -66,12 +68,21 @@ def load_run(path):
     pop_path, gen_path = os.path.join(path, "population.csv"), os.path.join(path, "generations.csv")
     # Evaluations happen when a multiple of eval_every is crossed; label each by that multiple.
     every = cfg["eval_every"]
+    population = read_csv(pop_path) if os.path.exists(pop_path) else []
+    generations = read_csv(gen_path) if os.path.exists(gen_path) else []
+    cut = until is not None and rows and int(rows[-1]["steps"]) // every * every > until
+    if cut:
+        rows = [r for r in rows if int(r["steps"]) // every * every <= until]
+        if not rows:
+            raise SystemExit(f"plot.py: error: {path} has no evaluation at or before --until {until}")
+        last = int(rows[-1]["generation"])  # the generation under way then, kept as a resume keeps it
+        population = [r for r in population if int(r["generation"]) < last]
+        generations = [g for g in generations if int(g["generation"]) <= last]
     steps = np.array([int(r["steps"]) // every * every for r in rows])
     return {"path": path, "env": cfg["env"], "algo": label(cfg), "seed": cfg["seed"], "code": code(cfg),
             "steps": steps, "returns": np.array([float(r["return_mean"]) for r in rows]),
             "wall_time": float(rows[-1]["wall_time"]) if rows else float("nan"),
-            "population": read_csv(pop_path) if os.path.exists(pop_path) else [],
-            "generations": read_csv(gen_path) if os.path.exists(gen_path) else [], "center": center_max_w(path)}
+            "population": population, "generations": generations, "center": None if cut else center_max_w(path)}
 
 
 def center_max_w(path):
@@ -199,8 +210,13 @@ def main(argv=None):
     p.add_argument("--out", default="results", help="folder for results.md and the PNGs")
     p.add_argument("--weights-also", nargs="*", default=[], metavar="RUN_DIR",
                    help="more runs for center_weights.png only (earlier BEL runs to compare), not in the table or curves")
+    p.add_argument("--until", type=int, default=None, metavar="ENV_STEPS",
+                   help="read the runs as they stood at this many env steps (their evaluations up to that grid "
+                        "step): runs of different lengths compared at one budget")
     args = p.parse_args(argv)
-    runs = [load_run(path) for path in args.runs]
+    if args.until is not None and args.until <= 0:
+        p.error(f"--until must be a positive number of env steps, got {args.until}")
+    runs = [load_run(path, args.until) for path in args.runs]
     groups = group_runs(runs)
     os.makedirs(args.out, exist_ok=True)
     text = table(groups)

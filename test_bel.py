@@ -2114,6 +2114,31 @@ def test_plot_groups_runs_and_tables_final_and_best(first_run, tmp_path):
     assert (out / "diversity.png").exists() == has_mpl
 
 
+def test_plot_until_reads_a_run_as_it_stood_then(first_run, tmp_path):
+    """plot.py --until N: the table's final, best and wall time are those of the evaluations whose
+    grid step (a multiple of --eval-every) is at most N, taken here by hand from eval.csv; the
+    generations are cut there too, and a bad N gets one line and exit 2."""
+    import plot
+    rows = read_eval(first_run)
+    every = json.load(open(os.path.join(first_run, "config.json")))["eval_every"]
+    until = int(rows[1]["steps"]) // every * every + every // 2  # between the 2nd and 3rd evaluations
+    kept = [r for r in rows if int(r["steps"]) // every * every <= until]
+    assert 0 < len(kept) < len(rows)
+    run = plot.load_run(first_run, until)
+    cells = [c.strip() for c in plot.table(plot.group_runs([run])).splitlines()[2].split("|")[1:-1]]
+    returns = [float(r["return_mean"]) for r in kept]
+    assert cells[3] == str(int(kept[-1]["steps"]) // every * every)
+    assert cells[4:6] == [f"{returns[-1]:.1f} ± 0.0", f"{max(returns):.1f} ± 0.0"]
+    assert cells[7] == plot.format_hours(float(kept[-1]["wall_time"]))
+    generation = int(kept[-1]["generation"])
+    assert all(int(g["generation"]) <= generation for g in run["generations"]) and run["center"] is None
+    assert len(run["generations"]) < len(plot.load_run(first_run)["generations"])
+    for bad in ("0", "-5"):
+        with pytest.raises(SystemExit) as e:
+            plot.main([first_run, "--until", bad, "--out", str(tmp_path)])
+        assert e.value.code == 2
+
+
 def test_plot_names_the_seeds_as_sweep_takes_them():
     """A table row names its seeds (a grid still filling up shows which), in sweep.py's --seeds form."""
     import plot
