@@ -2163,6 +2163,23 @@ def test_readme_tables_are_plot_tables_of_the_committed_runs():
             assert row in readme, row
 
 
+def test_readme_screens_table_is_plot_until_300k_of_the_committed_runs():
+    """The screens' table beside the 1M controls is plot.py --until 300000 over the README's own
+    command's run folders: in results/screens-64-300k/at-300k/results.md and in the README."""
+    import glob
+    import plot
+    res = os.path.join(HERE, "results")
+    runs = sorted(glob.glob(os.path.join(res, "screens-64-300k", "*__*"))) + sorted(
+        glob.glob(os.path.join(res, "halfcheetah-64-1m", "*__bel__*")) + glob.glob(os.path.join(res, "halfcheetah-64-1m", "*__td3-ensemble__*"))
+        + glob.glob(os.path.join(res, "walker2d-64-1m", "*__*")))
+    table = plot.table(plot.group_runs([plot.load_run(d, until=300000) for d in runs]))
+    assert open(os.path.join(res, "screens-64-300k", "at-300k", "results.md")).read().strip() == table
+    readme = open(os.path.join(HERE, "README.md")).read()
+    assert "--until 300000" in readme
+    for row in table.splitlines()[2:]:
+        assert row in readme, row
+
+
 def github_anchors(text):
     """The ids GitHub gives a markdown file's headings: lower case, punctuation but - dropped, spaces
     as -, and -1, -2, ... after a heading's second, third, ... occurrence."""
