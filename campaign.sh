@@ -18,7 +18,7 @@ clone() {  # clone COMMIT: CAMPAIGN/code-COMMIT, checked out at COMMIT
     [ -d "$dir" ] || { git clone -q "$here" "$dir" && git -C "$dir" checkout -q "$1"; }
     echo "$dir"
 }
-code=$(clone "$(git -C "$here" rev-parse --short HEAD)")
+code=$(clone 0caf38e)  # the commit the bounded-BRP campaign (g, f, e) started at: its runs name it
 screens=$(clone 764bcf7)  # the commit the screens started at: all six runs name it
 echo "$(date -u '+%F %T') campaign from $code (screens from $screens)"
 every="--eval-every 10000 --eval-episodes 10"
@@ -30,6 +30,10 @@ screen="--seeds 0-2 --algos bel --out $out/screens-64-300k --threads 1 --total-s
 # 1M (f). Their controls (bel-no-brp, td3-ensemble, td3) are committed and unchanged.
 fig3="--seeds 0-2 --total-steps 100000 --hidden 64,64 --eval-every 5000 --eval-episodes 5 --threads 1"
 f="--seeds 0-2 --algos bel --out $out/bounded-64-1m --threads 1 --total-steps 1000000 --hidden 64,64 $every"
+# Then the paper's sizes (e): HalfCheetah-v4, every default (256-256, batch 256, fp32: bf16's numerics are not
+# shown yet), bel, td3-ensemble and td3, seed by seed so that a stopped campaign holds whole seeds, two 1-thread
+# runs side by side (bench.py --scaling: 301 against 279 updates/s for one 2-thread run at 256-256).
+e="--envs HalfCheetah-v4 --algos bel,td3-ensemble,td3 --out $out/halfcheetah-256-1m-bounded --parallel 2 --threads 1 $every"
 lane1() {
     (cd "$screens" && python sweep.py --envs Walker2d-v4 $screen \
         && python sweep.py --envs Walker2d-v4 --seeds 0 --algos bel-no-brp --out "$out/control-50k" --threads 1 \
@@ -51,4 +55,6 @@ failed=0
 wait "$one" || failed=1
 wait "$two" || failed=1
 [ "$failed" = 0 ] || { echo "$(date -u '+%F %T') a sweep failed: see its run folder's error and submitit logs"; exit 1; }
+cd "$code"
+for seed in 0 1 2; do python sweep.py --seeds "$seed" $e; done
 echo "$(date -u '+%F %T') campaign done"
