@@ -18,6 +18,14 @@ clone() {  # clone COMMIT: CAMPAIGN/code-COMMIT, checked out at COMMIT
     [ -d "$dir" ] || { git clone -q "$here" "$dir" && git -C "$dir" checkout -q "$1"; }
     echo "$dir"
 }
+# On a new machine the campaign folder is gone: the finished runs committed in results/ count as done there.
+for name in screens-64-300k control-50k figure3a-bounded figure3bc-bounded bounded-64-1m halfcheetah-256-1m-bounded; do
+    for run in "$here/results/$name"/*__*; do
+        if [ -d "$run" ] && [ ! -e "$out/$name/$(basename "$run")" ]; then
+            mkdir -p "$out/$name" && cp -r "$run" "$out/$name/" && echo "$(date -u '+%F %T') $name/$(basename "$run") from results/"
+        fi
+    done
+done
 code=$(clone 0caf38e)  # the commit the bounded-BRP campaign (g, f, e) started at: its runs name it
 screens=$(clone 764bcf7)  # the commit the screens started at: all six runs name it
 echo "$(date -u '+%F %T') campaign from $code (screens from $screens)"
