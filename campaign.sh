@@ -39,9 +39,10 @@ screen="--seeds 0-2 --algos bel --out $out/screens-64-300k --threads 1 --total-s
 fig3="--seeds 0-2 --total-steps 100000 --hidden 64,64 --eval-every 5000 --eval-episodes 5 --threads 1"
 f="--seeds 0-2 --algos bel --out $out/bounded-64-1m --threads 1 --total-steps 1000000 --hidden 64,64 $every"
 # Then the paper's sizes (e): HalfCheetah-v4, every default (256-256, batch 256, fp32: bf16's numerics are not
-# shown yet), bel, td3-ensemble and td3, seed by seed so that a stopped campaign holds whole seeds, two 1-thread
-# runs side by side (bench.py --scaling: 301 against 279 updates/s for one 2-thread run at 256-256).
-e="--envs HalfCheetah-v4 --algos bel,td3-ensemble,td3 --out $out/halfcheetah-256-1m-bounded --parallel 2 --threads 1 $every"
+# shown yet), bel, td3-ensemble and td3, seed by seed so that a stopped campaign holds whole seeds: BEL and
+# TD3-Ensemble as two 1-thread runs side by side (bench.py --scaling: 301 against 279 updates/s for one 2-thread run
+# at 256-256), then TD3 alone on both threads (one learner: 1.4-1.5x the updates/s of 1 thread, AMD EPYC).
+e="--envs HalfCheetah-v4 --out $out/halfcheetah-256-1m-bounded $every"
 lane1() {
     (cd "$screens" && python sweep.py --envs Walker2d-v4 $screen \
         && python sweep.py --envs Walker2d-v4 --seeds 0 --algos bel-no-brp --out "$out/control-50k" --threads 1 \
@@ -64,5 +65,8 @@ wait "$one" || failed=1
 wait "$two" || failed=1
 [ "$failed" = 0 ] || { echo "$(date -u '+%F %T') a sweep failed: see its run folder's error and submitit logs"; exit 1; }
 cd "$code"
-for seed in 0 1 2; do python sweep.py --seeds "$seed" $e; done
+for seed in 0 1 2; do
+    python sweep.py --seeds "$seed" --algos bel,td3-ensemble --parallel 2 --threads 1 $e
+    python sweep.py --seeds "$seed" --algos td3 --threads 2 $e
+done
 echo "$(date -u '+%F %T') campaign done"
