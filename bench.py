@@ -245,10 +245,25 @@ def population_learner(rows, hidden, batch, n, device="cpu", matmul="fp32"):
     return lambda k: learner.train(buffer, k, loss, gen)  # train() ends by reading its losses
 
 
-def bench_threads(rows, hidden, batch, n_updates, repeats, n=5, matmul="fp32"):
-    """--scaling: the population's learner updates per second at each thread count, the counts
-    taking turns; {threads: (median rate, median ratio to 1 thread in the same turn)}."""
-    train = population_learner(rows, hidden, batch, n, matmul=matmul)
+def lone_learner(rows, hidden, batch, matmul="fp32"):
+    """td3_baseline.py's learner: one member, TD3's own actor loss, lr 3e-4, policy delay 2, one
+    update per call as its loop makes them."""
+    buffer = ReplayBuffer(OBS, ACT, len(rows))
+    buffer.extend(rows)
+    torch.manual_seed(0)
+    learner = TD3(OBS, ACT, -np.ones(ACT), np.ones(ACT), hidden, lr=3e-4, policy_delay=2, batch_size=batch,
+                  matmul=matmul)
+    gen = torch.Generator().manual_seed(0)
+
+    def train(k):
+        for _ in range(k):
+            learner.train(buffer, 1, generator=gen)
+    return train
+
+
+def bench_threads(train, n, n_updates, repeats):
+    """--scaling: train(k)'s learner updates per second (n members each) at each thread count, the
+    counts taking turns; {threads: (median rate, median ratio to 1 thread in the same turn)}."""
     counts = thread_counts(os.cpu_count())
     rates = {t: [] for t in counts}
     for threads in counts:
@@ -397,9 +412,9 @@ def brp_steps(run_dirs, targets=(0.05, 0.1), draws=5, search=256, heldout=2000):
 
 
 def scaling(quick, matmul="fp32"):
-    """--scaling: how the population update (lambda = 5, batch 256, eq. 8) scales with torch's threads
-    at 256-256 and 64-64, against one 1-thread process per core side by side, with the learner's
-    matmuls in `matmul`; the GPU rows (fp32) where CUDA exists."""
+    """--scaling: how the population update (lambda = 5, batch 256, eq. 8) and TD3's lone learner
+    scale with torch's threads at 256-256 and 64-64, against one 1-thread population per core side by
+    side, with the learner's matmuls in `matmul`; the GPU rows (fp32) where CUDA exists."""
     plumbing.set_threads(1)
     rows, batch, cores = random_transitions(2000 if quick else 20000), 64 if quick else 256, os.cpu_count()
     sizes = [(64, 64)] if quick else [(256, 256), (64, 64)]
@@ -409,9 +424,14 @@ def scaling(quick, matmul="fp32"):
     for hidden in sizes:
         k = 10 if quick else (60 if hidden[0] > 64 else 300)
         size = f"{hidden[0]}-{hidden[1]}"
-        rates = bench_threads(rows, hidden, batch, k, repeats=1 if quick else 3, matmul=matmul)
+        repeats = 1 if quick else 3
+        rates = bench_threads(population_learner(rows, hidden, batch, 5, matmul=matmul), 5, k, repeats)
         for threads, (rate, ratio) in rates.items():
             print(f"| {size} | one run, {threads} thread{'s' * (threads > 1)} | {rate:.0f} | {ratio:.2f}x |", flush=True)
+        for threads, (rate, ratio) in bench_threads(lone_learner(rows, hidden, batch, matmul), 1, 2 * k,
+                                                    repeats).items():
+            print(f"| {size} | TD3 alone (td3_baseline.py's one learner), {threads} thread{'s' * (threads > 1)} | "
+                  f"{rate:.0f} | {ratio:.2f}x |", flush=True)
         total = bench_side_by_side(rows, hidden, batch, k, matmul=matmul)
         print(f"| {size} | {cores} runs side by side, 1 thread each (summed) | {total:.0f} | "
               f"{total / rates[1][0]:.2f}x |", flush=True)
