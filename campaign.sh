@@ -41,7 +41,7 @@ f="--seeds 0-2 --algos bel --out $out/bounded-64-1m --threads 1 --total-steps 10
 # Then the paper's sizes (e): HalfCheetah-v4, every default (256-256, batch 256, fp32: bf16's numerics are not
 # shown yet), bel, td3-ensemble and td3, seed by seed so that a stopped campaign holds whole seeds: BEL and
 # TD3-Ensemble as two 1-thread runs side by side (bench.py --scaling: 301 against 279 updates/s for one 2-thread run
-# at 256-256), then TD3 alone on both threads (one learner: 1.4-1.5x the updates/s of 1 thread, AMD EPYC).
+# at 256-256), then TD3 alone on both threads (bench.py --scaling, AMD EPYC: its lone learner 1.47x faster on 2).
 e="--envs HalfCheetah-v4 --out $out/halfcheetah-256-1m-bounded $every"
 lane1() {
     (cd "$screens" && python sweep.py --envs Walker2d-v4 $screen \
