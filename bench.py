@@ -452,8 +452,8 @@ def precision(quick, n=5):
     taking turns, at 256-256 and 64-64, at 1 and 2 threads (and all cores, where there are more)."""
     rows, batch, cores = random_transitions(2000 if quick else 20000), 64 if quick else 256, os.cpu_count()
     sizes = [(64, 64)] if quick else [(256, 256), (64, 64)]
-    effect = "bf16 matmuls in effect" if plumbing.bf16_in_effect() else \
-        "no bf16 matrix units on this CPU: --matmul bf16 is exact fp32 here and the ratios are noise"
+    effect = "bf16 matrix units" if plumbing.cpu_bf16() else \
+        "no bf16 matrix units on this CPU: --matmul bf16 rounds as elsewhere, without their speed"
     print(f"\nmachine: {cpu_model()}, {cores} cores, torch {torch.__version__}; {effect}; population of {n}, batch "
           f"{batch}, eq. 8; learner updates per second, median of {1 if quick else 5} turns\n")
     print("| size | threads | fp32 | bf16 | bf16 / fp32 |\n|---|---|---|---|---|")

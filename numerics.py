@@ -12,8 +12,8 @@ b. --updates updates from the state in fp32 and in bf16 on the same random strea
    differ only in their random stream (minibatches and target noise: the spread every run lives
    with) and two fp32 learners on the same stream (0: the update is deterministic).
 DIR is a td3_baseline.py or bel.py run folder with a checkpoint.pt; its learner is rebuilt from its
-config.json (bel.py's with eq. 8 against its center). Where the CPU has no bf16 matrix units,
---matmul bf16 is exact fp32 and every row says so (errors 0, cosines 1).
+config.json (bel.py's with eq. 8 against its center). The numbers are the same on a CPU without bf16
+matrix units, only slower to get.
 """
 import copy
 import os
@@ -165,8 +165,7 @@ def numerics(args):
         raise plumbing.UsageError("give --state RUN_DIR, or --make-state RUN_DIR first")
     plumbing.set_threads(args.threads or os.cpu_count() or 1)
     cfg, ckpt = load_state(args.state)
-    effect = "bf16 matmuls in effect" if plumbing.bf16_in_effect() else \
-        "no bf16 matrix units on this CPU: --matmul bf16 is exact fp32 here"
+    effect = "bf16 matrix units" if plumbing.cpu_bf16() else "no bf16 matrix units on this CPU (same numerics, slower)"
     print(f"machine: {plumbing.machine()['cpu']}, torch {torch.__version__}; {effect}; state: {args.state} "
           f"({cfg['algo']}, {'-'.join(map(str, cfg['hidden']))}, {ckpt['counters']['env_steps']} env steps)")
     single_update(cfg, ckpt, args.batches)

@@ -111,8 +111,9 @@ def resume_args(build_parser, argv):
 
 def add_matmul_arg(p):
     p.add_argument("--matmul", choices=MATMULS, default="fp32",
-                   help="the learner update's matmuls: exact fp32, or bf16 inputs summed in fp32 where the CPU has "
-                        "bf16 matrix units (TF32 on CUDA); BRP, recombination, roll-outs and evaluation stay fp32")
+                   help="the learner update's matmuls: exact fp32, or the hidden layers' in bf16 with fp32 sums, faster "
+                        "where the CPU has bf16 matrix units (TF32 on CUDA); BRP, recombination, roll-outs and "
+                        "evaluation stay fp32")
 
 
 def add_run_dir_args(p):
@@ -303,7 +304,7 @@ def bf16_in_effect():
     a, b = torch.ones(64, 64), torch.full((64, 64), 1 + 2 ** -10)
     with matmul_precision("bf16"):
         low = a @ b
-    return not torch.equal(low, a @ b)
+    return not torch.equal(low.float(), a @ b)
 
 
 def load_config(run_dir):
@@ -475,9 +476,9 @@ class Run:
                               keep=(lambda r: int(r["generation"]) < gen) if args.resume else None) if population else None
         self.gen_log = CsvLog(os.path.join(self.dir, "generations.csv"), generations_header(len(args.hidden) + 1),
                               keep=(lambda r: int(r["generation"]) <= gen) if args.resume else None) if population else None
-        if args.matmul == "bf16" and args.device == "cpu" and not bf16_in_effect():
-            print("--matmul bf16: torch has no bf16 matmul for this CPU (it lacks amx_bf16 and avx512_bf16), so the "
-                  "learner's matmuls stay exact fp32 here and run no faster", file=sys.stderr, flush=True)
+        if args.matmul == "bf16" and args.device == "cpu" and not cpu_bf16():
+            print("--matmul bf16: this CPU has no bf16 matrix units (it lacks amx_bf16 and avx512_bf16), so the "
+                  "learner's matmuls round to bf16 as elsewhere but run no faster here", file=sys.stderr, flush=True)
         self.start = time.time() - self.wall_time
         self.rate, self.last_line = RecentRate(steps), time.monotonic()
 
@@ -497,12 +498,12 @@ class Run:
     def note_resume(self):
         """A resume by other code or on another machine than the run's start is added to
         config.json's "resumed_with": the commit and whether its tree was dirty (where known), the
-        machine, whether bf16 matmuls are in effect there, and the env steps it took over at."""
+        machine, whether it has bf16 matrix units, and the env steps it took over at."""
         code, here = provenance(), machine()
         config = load_config(self.dir)
         if code == config.get("git") and here == config.get("machine"):
             return
-        config.setdefault("resumed_with", []).append({**(code or {}), "machine": here, "bf16_in_effect": bf16_in_effect(),
+        config.setdefault("resumed_with", []).append({**(code or {}), "machine": here, "cpu_bf16": cpu_bf16(),
                                                       "env_steps": self.env_steps})
         self.save_config(config)
 

@@ -21,10 +21,10 @@ plain TD3 learner.
 On the CPU, call torch.set_flush_denormal(True) before torch starts its threads, as bel.py does
 (plumbing.set_threads): Adam's moments decay into subnormal floats, which slow the update by up to 12%.
 
-`matmul="bf16"` runs the matmuls of `train` (forward and backward: online and target networks, and
-the center's forward in eq. 8) with bf16 inputs summed in fp32, on CPUs with bf16 matrix units
-(amx_bf16, avx512_bf16); elsewhere they stay exact fp32. On CUDA it means TF32. Weights, Adam's
-moments, targets and losses are held in fp32 always.
+`matmul="bf16"` runs the hidden layers' matmuls of `train` (forward and backward: online and target
+networks, and the center's forward in eq. 8) in bf16 with fp32 sums, by autocast: faster on CPUs with
+bf16 matrix units (amx_bf16, avx512_bf16), the same rounding and no faster elsewhere. On CUDA it
+means TF32. Weights, Adam's moments, the learner's output layers, targets and losses stay fp32.
 """
 import contextlib
 import copy
@@ -81,11 +81,13 @@ class MLPs(nn.Module):
         layers = list(zip(self.weights, self.biases))
         if rows is not None:  # only then: the backward of a slice writes a full-size zero gradient
             layers = [(w[rows], b[rows]) for w, b in layers]
-        for i, (w, b) in enumerate(layers):
-            x = torch.baddbmm(b, x, w)
-            if i < len(layers) - 1:
-                x = torch.relu_(x)  # in place: baddbmm's backward does not need its output
-        return x
+        for w, b in layers[:-1]:
+            x = torch.relu_(torch.baddbmm(b, x, w))  # in place: baddbmm's backward does not need its output
+        w, b = layers[-1]
+        # The output layer in fp32 even under --matmul bf16: a TD error of 1 is below bf16's spacing of Q
+        # (2 at Q = 500), and this layer's cost is nothing beside the hidden ones.
+        with torch.autocast(x.device.type, enabled=False):
+            return torch.baddbmm(b, x.float(), w)
 
 
 def transition_rows(obs, action, reward, next_obs, terminated):
@@ -135,20 +137,23 @@ MATMULS = ("fp32", "bf16")
 
 @contextlib.contextmanager
 def matmul_precision(matmul, device="cpu"):
-    """fp32 matmuls inside this block with bf16 inputs (oneDNN, CPU) or TF32 (CUDA), if `matmul` is
-    "bf16"; the setting before it is restored on exit, so nothing outside the block changes."""
-    # oneDNN's fp32-precision flag, not autocast: the tensors stay fp32 (no casts, no bf16 copies); measured once
-    # on an AMX Xeon, 256-256: 1.70x fp32's speed at 2 threads (autocast 1.54x), 1.66x at 1 (autocast 1.77x).
+    """The matmuls inside this block on bf16 copies with fp32 sums (CPU) or in TF32 (CUDA), if `matmul`
+    is "bf16". The learner's output layers stay fp32 (MLPs.forward), and so do the weights and Adam;
+    the hidden layers' outputs and gradients come out of the matmuls in bf16. Nothing outside changes."""
     if matmul == "fp32":
         yield
-        return
-    backend = torch.backends.cuda.matmul if torch.device(device).type == "cuda" else torch.backends.mkldnn.matmul
-    before = backend.fp32_precision
-    backend.fp32_precision = "tf32" if backend is torch.backends.cuda.matmul else "bf16"
-    try:
-        yield
-    finally:
-        backend.fp32_precision = before
+    elif torch.device(device).type == "cuda":
+        before = torch.backends.cuda.matmul.fp32_precision
+        torch.backends.cuda.matmul.fp32_precision = "tf32"
+        try:
+            yield
+        finally:
+            torch.backends.cuda.matmul.fp32_precision = before
+    else:
+        # Autocast, not oneDNN's fp32-precision flag: the flag rounds only on AMX CPUs (on an AVX-512-bf16
+        # EPYC it is exact fp32), autocast on all. No cast cache: the optimizer changes the weights in place.
+        with torch.autocast("cpu", dtype=torch.bfloat16, cache_enabled=False):
+            yield
 
 
 def linears(actor):

@@ -1373,8 +1373,8 @@ def test_no_commit_outside_a_git_checkout_or_without_git(tmp_path, monkeypatch):
 
 
 def test_a_resume_by_other_code_is_recorded(checkpointed_runs, tmp_path, monkeypatch):
-    """--resume by code of another commit adds that commit, the machine, whether bf16 matmuls are in
-    effect there and the env steps it took over at to config.json's "resumed_with"; plot.py's table
+    """--resume by code of another commit adds that commit, the machine, whether it has bf16 matrix
+    units and the env steps it took over at to config.json's "resumed_with"; plot.py's table
     then names both commits."""
     import plot
     run_dir = str(tmp_path / "run")
@@ -1386,7 +1386,7 @@ def test_a_resume_by_other_code_is_recorded(checkpointed_runs, tmp_path, monkeyp
     cfg = load_center(run_dir)[1]
     assert cfg.get("git") == started
     assert cfg["resumed_with"] == [{"commit": "f" * 40, "dirty": True, "machine": plumbing.machine(),
-                                    "bf16_in_effect": plumbing.bf16_in_effect(), "env_steps": at}]
+                                    "cpu_bf16": plumbing.cpu_bf16(), "env_steps": at}]
     row = plot.table(plot.group_runs([plot.load_run(run_dir)])).splitlines()[2]
     first = [started["commit"][:7] + ("+dirty" if started["dirty"] else "")] if started else []
     assert row.endswith("| " + ", ".join(first + ["fffffff+dirty"]) + " |")
@@ -2417,14 +2417,17 @@ def test_play_video_writes_a_gif_or_says_why(first_run, tmp_path):
 # --matmul bf16: the learner's update only; exact fp32 everywhere else
 # ------------------------------------------------------------------------------------------------
 
-def fp32_precision():
+def precision():
+    """What a CPU matmul does here: "bf16" under bf16 autocast, else oneDNN's fp32 setting."""
+    if torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16:
+        return "bf16"
     return torch.backends.mkldnn.matmul.fp32_precision
 
 
 def spy(seen, name, fn):
     """fn, recording the matmul precision in force at each call under seen[name]."""
     def wrapped(*a, **k):
-        seen.setdefault(name, set()).add(fp32_precision())
+        seen.setdefault(name, set()).add(precision())
         return fn(*a, **k)
     return wrapped
 
@@ -2432,12 +2435,12 @@ def spy(seen, name, fn):
 @pytest.fixture(scope="module")
 def bf16_run(tmp_path_factory):
     """A tiny BEL run with --matmul bf16, with the precision in force at each step of the loop
-    (taken from the flag itself, so on any CPU) and what the run printed to stderr."""
+    and what the run printed to stderr."""
     seen, patch = {}, pytest.MonkeyPatch()
     for module, name in [(td3.TD3, "update"), (bel, "brp"), (bel, "sensitivity"), (bel, "divergence"),
                          (bel, "recombine"), (bel, "rollout"), (plumbing, "evaluate")]:
         patch.setattr(module, name, spy(seen, name, getattr(module, name)))
-    before, err = fp32_precision(), io.StringIO()
+    before, err = precision(), io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
             run_dir = tiny_run(tmp_path_factory.mktemp("bf16"), "--matmul", "bf16")
@@ -2447,11 +2450,11 @@ def bf16_run(tmp_path_factory):
 
 
 def test_matmul_bf16_is_scoped_to_the_learners_update(bf16_run):
-    """With --matmul bf16 every TD3 update runs under oneDNN's bf16 flag, and BRP (eq. 5 and its
-    search), the logged divergences, recombination, roll-outs and evaluation under the setting the
-    process had before, which is left as it was."""
+    """With --matmul bf16 every TD3 update runs under bf16 autocast, and BRP (eq. 5 and its search),
+    the logged divergences, recombination, roll-outs and evaluation under the setting the process
+    had before, which is left as it was."""
     _, seen, before, _ = bf16_run
-    assert before != "bf16" and fp32_precision() == before
+    assert before != "bf16" and precision() == before
     assert set(seen) == {"update", "brp", "sensitivity", "divergence", "recombine", "rollout", "evaluate"}
     assert seen.pop("update") == {"bf16"}
     assert all(v == {before} for v in seen.values()), seen
@@ -2465,9 +2468,9 @@ def test_brp_under_matmul_bf16_puts_every_offspring_within_eps(bf16_run):
 
 
 def test_same_seed_twice_with_matmul_bf16_gives_the_same_run(bf16_run, first_run, tmp_path):
-    """Where bf16 is in effect, a second bf16 run of the seed equals the first, file for file; where it
-    is not, the bf16 run is the fp32 run itself (the exact fallback), so that run stands in for it."""
-    again = tiny_run(tmp_path, "--matmul", "bf16") if plumbing.bf16_in_effect() else first_run
+    """A second bf16 run of the seed equals the first, file for file, and differs from the fp32 run."""
+    again = tiny_run(tmp_path, "--matmul", "bf16")
+    assert read_rows(again, "population.csv") != read_rows(first_run, "population.csv")
     for name in ("eval.csv", "population.csv", "generations.csv"):
         assert read_rows(again, name) == read_rows(bf16_run[0], name)
     assert all(torch.equal(a, b) for a, b in zip(load_center(again)[0].state_dict().values(),
@@ -2476,8 +2479,8 @@ def test_same_seed_twice_with_matmul_bf16_gives_the_same_run(bf16_run, first_run
 
 def test_config_records_the_matmul_and_the_cpus_bf16_units(bf16_run, first_run):
     """config.json has matmul, cpu_bf16 (amx_bf16, avx512_bf16 or an ARM CPU's bf16 in /proc/cpuinfo)
-    and bf16_in_effect (whether a bf16 product differs from fp32's here); where it is not in
-    effect, a bf16 run says in one line that it is no faster here."""
+    and bf16_in_effect (whether a bf16 product differs from fp32's here); where the CPU has no bf16
+    units, a bf16 run says in one line that it is no faster here."""
     flags = set(open("/proc/cpuinfo").read().split()) if os.path.exists("/proc/cpuinfo") else set()
     run_dir, _, _, err = bf16_run
     assert json.load(open(os.path.join(run_dir, "config.json")))["matmul"] == "bf16"
@@ -2485,10 +2488,10 @@ def test_config_records_the_matmul_and_the_cpus_bf16_units(bf16_run, first_run):
     assert cfg["matmul"] == "fp32" and cfg["cpu_bf16"] is bool(flags & {"amx_bf16", "avx512_bf16", "bf16"})
     a, b = torch.ones(64, 64), torch.full((64, 64), 1 + 2 ** -10)  # 1 + 2^-10 rounds to 1 in bf16
     with td3.matmul_precision("bf16"):
-        rounded = torch.equal(a @ b, torch.full((64, 64), 64.0))
+        rounded = torch.equal((a @ b).float(), torch.full((64, 64), 64.0))
     assert cfg["bf16_in_effect"] is rounded
     notes = [line for line in err.splitlines() if "--matmul bf16" in line]
-    assert len(notes) == (0 if rounded else 1) and all("no faster" in line for line in notes)
+    assert len(notes) == (0 if cfg["cpu_bf16"] else 1) and all("no faster" in line for line in notes)
 
 
 def test_resume_keeps_the_runs_matmul(checkpointed_runs, bf16_run, tmp_path, capsys):
@@ -2519,20 +2522,20 @@ def test_matmul_precision_is_restored_after_train_even_when_it_fails():
 
     buf = td3.ReplayBuffer(OBS, ACT, 16)
     buf.extend(td3.transition_rows(*zip(*make_transitions([0, 1, 0, 0, 1, 0], 2))))
-    before = fp32_precision()
+    before = precision()
     assert before != "bf16"
     first = learner("fp32")
     first.train(buf, 5, generator=torch.Generator().manual_seed(1))
     inside = []
-    learner("bf16").train(buf, 5, lambda q1, pi, obs: inside.append(fp32_precision()) or -q1.mean((1, 2)),
+    learner("bf16").train(buf, 5, lambda q1, pi, obs: inside.append(precision()) or -q1.mean((1, 2)),
                           torch.Generator().manual_seed(1))
-    assert inside == ["bf16"] * 5 and fp32_precision() == before
+    assert inside == ["bf16"] * 5 and precision() == before
 
     def failing(q1, pi, obs):
         raise ValueError("a failing actor loss")
     with pytest.raises(ValueError):
         learner("bf16").train(buf, 1, failing)
-    assert fp32_precision() == before
+    assert precision() == before
     again = learner("fp32")
     again.train(buf, 5, generator=torch.Generator().manual_seed(1))
     assert all(torch.equal(p, q) for p, q in zip(first.online, again.online))
@@ -2561,12 +2564,44 @@ def test_bench_precision_and_numerics_run_on_a_saved_state(first_run, capsys):
              re.findall(r"^\| (fp32 / \w+, [\w ]+) \| (.+) \|$", out, re.M)}
     assert drift["fp32 / fp32, same random stream"] == [0.0, 0.0]
     assert all(v > 0 for v in drift["fp32 / fp32, another random stream"])
-    if plumbing.bf16_in_effect():  # Q and y within 5%; the losses, small differences of such values, only move
-        assert 0 < float(errors["Q"]) < 0.05 and 0 < float(errors["y"]) < 0.05, out
-        assert all(0 < float(e) < math.inf for e in errors.values()), out
-    else:
-        assert all(float(e) == 0 for e in errors.values()) and all(float(c) == 1 for c in cosines), out
-        assert drift["fp32 / bf16, same random stream"] == [0.0, 0.0]
+    # Q and y within 5%; the losses, small differences of such values, only move
+    assert 0 < float(errors["Q"]) < 0.05 and 0 < float(errors["y"]) < 0.05, out
+    assert all(0 < float(e) < math.inf for e in errors.values()), out
+    assert all(v > 0 for v in drift["fp32 / bf16, same random stream"])
+
+
+def test_matmul_bf16_rounds_the_hidden_layers_and_keeps_the_output_layer_fp32():
+    """Under --matmul bf16 the critic's Q equals, bit for bit, the hand computation: each hidden layer
+    b + x W on bf16 copies of x, W and b, then ReLU; the output layer on fp32 copies of all three."""
+    torch.manual_seed(0)
+    learner = td3.TD3(OBS, ACT, LOW, HIGH, (32, 32), n=3, matmul="bf16")
+    obs, action = torch.randn(3, 16, OBS), torch.rand(3, 16, ACT) * 2 - 1
+    with td3.matmul_precision("bf16"), torch.no_grad():
+        q = learner.q(learner.critic, obs, action)
+    x = torch.cat([obs, action], -1).repeat(2, 1, 1)
+    *hidden, (w, b) = zip(learner.critic.weights, learner.critic.biases)
+    with torch.no_grad():
+        for wh, bh in hidden:
+            x = torch.relu(torch.baddbmm(bh.bfloat16(), x.bfloat16(), wh.bfloat16()))
+        hand = torch.baddbmm(b, x.float(), w).unflatten(0, (2, 3))
+    assert q.dtype == torch.float32 and torch.equal(q, hand)
+    with torch.no_grad():
+        assert not torch.equal(q, learner.q(learner.critic, obs, action))  # fp32 outside the block
+
+
+def test_matmul_bf16_uses_the_weights_of_each_step():
+    """k bf16 updates in one train() call equal k calls of one update each on the same random stream:
+    each step's bf16 copies are made from the weights the optimizer has just changed."""
+    buf = td3.ReplayBuffer(OBS, ACT, 16)
+    buf.extend(td3.transition_rows(*zip(*make_transitions([0, 1, 0, 0, 1, 0], 2))))
+    learners = []
+    for calls in ([4], [1, 1, 1, 1]):
+        torch.manual_seed(0)
+        learner, gen = td3.TD3(OBS, ACT, LOW, HIGH, (8, 8), n=2, batch_size=8, matmul="bf16"), torch.Generator().manual_seed(1)
+        for k in calls:
+            learner.train(buf, k, generator=gen)
+        learners.append(learner)
+    assert all(torch.equal(p, q) for p, q in zip(learners[0].online, learners[1].online))
 
 
 # ------------------------------------------------------------------------------------------------
