@@ -12,8 +12,8 @@ b. --updates updates from the state in fp32 and in bf16 on the same random strea
    differ only in their random stream (minibatches and target noise: the spread every run lives
    with) and two fp32 learners on the same stream (0: the update is deterministic).
 DIR is a td3_baseline.py or bel.py run folder with a checkpoint.pt; its learner is rebuilt from its
-config.json (bel.py's with eq. 8 against its center). The numbers are the same on a CPU without bf16
-matrix units, only slower to get.
+config.json (bel.py's with eq. 8 against its center). A CPU without bf16 matrix units rounds the same
+way, slower, and may sum in another order.
 """
 import copy
 import os

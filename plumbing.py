@@ -290,7 +290,7 @@ def machine():
 
 def cpu_bf16():
     """Whether /proc/cpuinfo lists bf16 matrix instructions: amx_bf16 or avx512_bf16 among an x86
-    CPU's flags, bf16 among an ARM CPU's features. Torch decides for itself: see bf16_in_effect."""
+    CPU's flags, bf16 among an ARM CPU's features: whether --matmul bf16 can be faster here."""
     try:
         with open("/proc/cpuinfo") as f:
             flags = next((line.split(":", 1)[1].split() for line in f if line.startswith(("flags", "Features"))), [])
@@ -478,7 +478,7 @@ class Run:
                               keep=(lambda r: int(r["generation"]) <= gen) if args.resume else None) if population else None
         if args.matmul == "bf16" and args.device == "cpu" and not cpu_bf16():
             print("--matmul bf16: this CPU has no bf16 matrix units (it lacks amx_bf16 and avx512_bf16), so the "
-                  "learner's matmuls round to bf16 as elsewhere but run no faster here", file=sys.stderr, flush=True)
+                  "learner's matmuls round to bf16 as elsewhere but run no faster here, maybe slower", file=sys.stderr, flush=True)
         self.start = time.time() - self.wall_time
         self.rate, self.last_line = RecentRate(steps), time.monotonic()
 

@@ -22,9 +22,10 @@ On the CPU, call torch.set_flush_denormal(True) before torch starts its threads,
 (plumbing.set_threads): Adam's moments decay into subnormal floats, which slow the update by up to 12%.
 
 `matmul="bf16"` runs the hidden layers' matmuls of `train` (forward and backward: online and target
-networks, and the center's forward in eq. 8) in bf16 with fp32 sums, by autocast: faster on CPUs with
-bf16 matrix units (amx_bf16, avx512_bf16), the same rounding and no faster elsewhere. On CUDA it
-means TF32. Weights, Adam's moments, the learner's output layers, targets and losses stay fp32.
+networks) in bf16 with fp32 sums, by autocast: faster on CPUs with bf16 matrix units (amx_bf16,
+avx512_bf16), the same rounding but no faster elsewhere. Weights, Adam's moments, the learner's output
+layers, targets and losses stay fp32; a caller's plain nn.Linear modules (eq. 8's center) run wholly
+in bf16. On CUDA it means TF32 in every layer.
 """
 import contextlib
 import copy
@@ -138,8 +139,9 @@ MATMULS = ("fp32", "bf16")
 @contextlib.contextmanager
 def matmul_precision(matmul, device="cpu"):
     """The matmuls inside this block on bf16 copies with fp32 sums (CPU) or in TF32 (CUDA), if `matmul`
-    is "bf16". The learner's output layers stay fp32 (MLPs.forward), and so do the weights and Adam;
-    the hidden layers' outputs and gradients come out of the matmuls in bf16. Nothing outside changes."""
+    is "bf16". On the CPU the learner's output layers stay fp32 (MLPs.forward), and so do the weights
+    and Adam; the hidden layers' outputs and gradients come out of the matmuls in bf16. Nothing
+    outside the block changes."""
     if matmul == "fp32":
         yield
     elif torch.device(device).type == "cuda":

@@ -2489,7 +2489,7 @@ def test_config_records_the_matmul_and_the_cpus_bf16_units(bf16_run, first_run):
     a, b = torch.ones(64, 64), torch.full((64, 64), 1 + 2 ** -10)  # 1 + 2^-10 rounds to 1 in bf16
     with td3.matmul_precision("bf16"):
         rounded = torch.equal((a @ b).float(), torch.full((64, 64), 64.0))
-    assert cfg["bf16_in_effect"] is rounded
+    assert rounded and cfg["bf16_in_effect"] is True  # autocast rounds on every CPU, with bf16 units or not
     notes = [line for line in err.splitlines() if "--matmul bf16" in line]
     assert len(notes) == (0 if cfg["cpu_bf16"] else 1) and all("no faster" in line for line in notes)
 
@@ -2544,8 +2544,8 @@ def test_matmul_precision_is_restored_after_train_even_when_it_fails():
 def test_bench_precision_and_numerics_run_on_a_saved_state(first_run, capsys):
     """bench.py --precision --quick: fp32 and bf16 rows with their ratio at each thread count;
     numerics.py on a run's checkpoint: every loss and layer, and the drift of two fp32 learners on
-    one minibatch stream is exactly 0, on two streams above 0. Where bf16 is not in effect its
-    errors are exactly 0 and its cosines 1; where it is, its errors lie in (0, 5%)."""
+    one minibatch stream is exactly 0, on two streams above 0; bf16's errors lie in (0, 5%), its
+    gradients' cosines in (0.5, 1] and its drift above 0."""
     import bench
     import numerics
     threads = torch.get_num_threads()
@@ -2567,6 +2567,7 @@ def test_bench_precision_and_numerics_run_on_a_saved_state(first_run, capsys):
     # Q and y within 5%; the losses, small differences of such values, only move
     assert 0 < float(errors["Q"]) < 0.05 and 0 < float(errors["y"]) < 0.05, out
     assert all(0 < float(e) < math.inf for e in errors.values()), out
+    assert all(0.5 < float(c) <= 1 for c in cosines), out
     assert all(v > 0 for v in drift["fp32 / bf16, same random stream"])
 
 
