@@ -19,7 +19,8 @@ clone() {  # clone COMMIT: CAMPAIGN/code-COMMIT, checked out at COMMIT
     echo "$dir"
 }
 # On a new machine the campaign folder is gone: the finished runs committed in results/ count as done there.
-for name in screens-64-300k control-50k figure3a-bounded figure3bc-bounded bounded-64-1m halfcheetah-256-1m-bounded; do
+for name in screens-64-300k control-50k figure3a-bounded figure3bc-bounded bounded-64-1m halfcheetah-256-1m-bounded \
+        precision-bf16-200k precision-bf16-1m; do
     for run in "$here/results/$name"/*__*; do
         if [ -d "$run" ] && [ ! -e "$out/$name/$(basename "$run")" ]; then
             mkdir -p "$out/$name" && cp -r "$run" "$out/$name/" && echo "$(date -u '+%F %T') $name/$(basename "$run") from results/"
@@ -64,9 +65,25 @@ failed=0
 wait "$one" || failed=1
 wait "$two" || failed=1
 [ "$failed" = 0 ] || { echo "$(date -u '+%F %T') a sweep failed: see its run folder's error and submitit logs"; exit 1; }
-cd "$code"
-for seed in 0 1 2; do
-    python sweep.py --seeds "$seed" --algos bel,td3-ensemble --parallel 2 --threads 1 $e
-    python sweep.py --seeds "$seed" --algos td3 --threads 2 $e
-done
+e_seed() {
+    (cd "$code" && python sweep.py --seeds "$1" --algos bel,td3-ensemble --parallel 2 --threads 1 $e \
+        && python sweep.py --seeds "$1" --algos td3 --threads 2 $e)
+}
+e_seed 0
+# After e's seed 0, the precision control of --matmul bf16 (results/README.md, "bf16 matmuls"), from the commit
+# that made bf16 autocast: BEL seed 0 to 200k and TD3 seed 0 to 1M at the paper's sizes, beside e's fp32 BEL seed 0
+# and item c's fp32 TD3 seed 0, on one thread each. Only on a CPU with bf16 units: elsewhere bf16 is no faster.
+bf16=$(clone 000f3fb)
+if (cd "$bf16" && python -c "import plumbing, sys; sys.exit(not plumbing.cpu_bf16())"); then
+    low="--envs HalfCheetah-v4 --seeds 0 --matmul bf16 --threads 1 $every"
+    (cd "$bf16" && python sweep.py --algos bel --total-steps 200000 --out "$out/precision-bf16-200k" $low) & one=$!
+    (cd "$bf16" && python sweep.py --algos td3 --out "$out/precision-bf16-1m" $low) & two=$!
+    wait "$one" || failed=1
+    wait "$two" || failed=1
+    [ "$failed" = 0 ] || { echo "$(date -u '+%F %T') a bf16 sweep failed: see its run folder's error"; exit 1; }
+else
+    echo "$(date -u '+%F %T') no bf16 matrix units on this CPU: the bf16 precision control waits for one that has them"
+fi
+e_seed 1
+e_seed 2
 echo "$(date -u '+%F %T') campaign done"
