@@ -4,7 +4,7 @@
     python numerics.py --state DIR              the tables below, from DIR's checkpoint.pt
 
 a. one update on one minibatch, fp32 and bf16 from the same state: the relative error of Q (both
-   heads), of eq. 3's target y and of each loss, and the cosine between the fp32 and the bf16
+   heads), of the members' actions, of eq. 3's target y and of each loss, and the cosine between the fp32 and the bf16
    gradient of each layer; median and worst over --batches minibatches. The actor's loss and
    gradients follow each arm's own critic step, so they carry that step's difference too;
 b. --updates updates from the state in fp32 and in bf16 on the same random stream: how far the
@@ -74,16 +74,16 @@ def names(learner):
 
 
 def one_update(cfg, ckpt, matmul, batch, noise):
-    """Q, y, the two losses and every online parameter's gradient of one update in `matmul`."""
+    """Q, the actions, y, the two losses and every online parameter's gradient of one update in `matmul`."""
     learner, actor_loss = rebuild(cfg, ckpt, matmul)
     obs, action, reward, next_obs, terminated = batch
     with matmul_precision(matmul):
         with torch.no_grad():
-            q = learner.q(learner.critic, obs, action)
+            q, pi = learner.q(learner.critic, obs, action), learner.pi(learner.actor, obs)
         y = learner.target(reward, next_obs, terminated, noise)
         critic_loss, loss = learner.update(batch, noise, actor_loss)
     grads = [p.grad for mlp in (learner.actor, learner.critic) for pair in zip(mlp.weights, mlp.biases) for p in pair]
-    return {"Q": q, "y": y, "critic loss": critic_loss, "actor loss": loss}, grads
+    return {"Q": q, "actions": pi, "y": y, "critic loss": critic_loss, "actor loss": loss}, grads
 
 
 def relative_error(low, exact):

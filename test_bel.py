@@ -2557,15 +2557,15 @@ def test_bench_precision_and_numerics_run_on_a_saved_state(first_run, capsys):
     out = capsys.readouterr().out
     rows = re.findall(r"^\| 64-64 \| (\d+) \| (\d+) \| (\d+) \| ([\d.]+)x \|$", out, re.M)
     assert [int(r[0]) for r in rows] == sorted({1, min(2, os.cpu_count()), os.cpu_count()}), out
-    errors = dict(re.findall(r"^\| (Q|y|critic loss|actor loss) \| ([\d.e+-]+) \|", out, re.M))
+    errors = dict(re.findall(r"^\| (Q|actions|y|critic loss|actor loss) \| ([\d.e+-]+) \|", out, re.M))
     cosines = re.findall(r"^\| (?:actor|critic) layer \d (?:weight|bias) \| ([\d.]+) \|", out, re.M)
-    assert set(errors) == {"Q", "y", "critic loss", "actor loss"} and len(cosines) == 12
+    assert set(errors) == {"Q", "actions", "y", "critic loss", "actor loss"} and len(cosines) == 12
     drift = {label: [float(v) for v in values.split(" | ")] for label, values in
              re.findall(r"^\| (fp32 / \w+, [\w ]+) \| (.+) \|$", out, re.M)}
     assert drift["fp32 / fp32, same random stream"] == [0.0, 0.0]
     assert all(v > 0 for v in drift["fp32 / fp32, another random stream"])
-    # Q and y within 5%; the losses, small differences of such values, only move
-    assert 0 < float(errors["Q"]) < 0.05 and 0 < float(errors["y"]) < 0.05, out
+    # Q, the actions and y within 5%; the losses, small differences of such values, only move
+    assert all(0 < float(errors[k]) < 0.05 for k in ("Q", "actions", "y")), out
     assert all(0 < float(e) < math.inf for e in errors.values()), out
     assert all(0.5 < float(c) <= 1 for c in cosines), out
     assert all(v > 0 for v in drift["fp32 / bf16, same random stream"])
