@@ -23,17 +23,18 @@ def read_csv(path):
 
 
 def label(cfg):
-    """The algorithm, with the Figure 3 ablation it runs, if any, and BRP's step where it is not the
-    default: 'bel', 'bel (no BRP)', 'bel (literal eq. 6)', ... Runs from before --brp-step took eq. 6
-    literally, so a config.json without it names the literal step."""
-    algo = cfg.get("algo", "bel")
-    if algo != "bel":
-        return algo
-    brp = cfg["brp_max_delta"] > 0
-    step = cfg.get("brp_step", "literal")
-    tags = [t for t, on in (("no BRP", not brp), ("no BTT", cfg["alpha"] == 0), ("distill", cfg["recombine"] == "distill"),
-                            ("literal eq. 6", brp and step == "literal"), ("Sens floor", brp and step == "floor")) if on]
-    return f"bel ({', '.join(tags)})" if tags else "bel"
+    """The algorithm, with the Figure 3 ablation it runs, if any, BRP's step where it is not the
+    default, and bf16 for --matmul bf16: 'bel', 'bel (no BRP)', 'bel (literal eq. 6)', 'td3 (bf16)', ...
+    Runs from before --brp-step took eq. 6 literally, so a config.json without it names the literal step."""
+    algo, tags = cfg.get("algo", "bel"), []
+    if algo == "bel":
+        brp = cfg["brp_max_delta"] > 0
+        step = cfg.get("brp_step", "literal")
+        tags = [t for t, on in (("no BRP", not brp), ("no BTT", cfg["alpha"] == 0), ("distill", cfg["recombine"] == "distill"),
+                                ("literal eq. 6", brp and step == "literal"), ("Sens floor", brp and step == "floor")) if on]
+    if cfg.get("matmul") == "bf16":
+        tags.append("bf16")
+    return f"{algo} ({', '.join(tags)})" if tags else algo
 
 
 def code(cfg):

@@ -2139,6 +2139,17 @@ def test_plot_until_reads_a_run_as_it_stood_then(first_run, tmp_path):
         assert e.value.code == 2
 
 
+def test_plot_keeps_bf16_runs_apart_from_fp32_ones(bf16_run, first_run):
+    """plot.py's table gives a --matmul bf16 run its own row beside the fp32 run of the same algorithm
+    and seed, each with its own final return from its own eval.csv."""
+    import plot
+    rows = plot.table(plot.group_runs([plot.load_run(first_run), plot.load_run(bf16_run[0])])).splitlines()[2:]
+    finals = {c[1]: c[4] for c in ([x.strip() for x in row.split("|")[1:-1]] for row in rows)}
+    assert finals == {name: f"{float(read_eval(d)[-1]['return_mean']):.1f} ± 0.0"
+                      for name, d in (("bel", first_run), ("bel (bf16)", bf16_run[0]))}
+    assert plot.label({"algo": "td3", "matmul": "bf16"}) == "td3 (bf16)" and plot.label({"algo": "td3"}) == "td3"
+
+
 def test_plot_names_the_seeds_as_sweep_takes_them():
     """A table row names its seeds (a grid still filling up shows which), in sweep.py's --seeds form."""
     import plot
