@@ -165,7 +165,7 @@ def numerics(args):
         raise plumbing.UsageError("give --state RUN_DIR, or --make-state RUN_DIR first")
     plumbing.set_threads(args.threads or os.cpu_count() or 1)
     cfg, ckpt = load_state(args.state)
-    effect = "bf16 matrix units" if plumbing.cpu_bf16() else "no bf16 matrix units on this CPU (same numerics, slower)"
+    effect = "bf16 matrix units" if plumbing.cpu_bf16() else "no bf16 matrix units on this CPU (the same rounding, slower)"
     print(f"machine: {plumbing.machine()['cpu']}, torch {torch.__version__}; {effect}; state: {args.state} "
           f"({cfg['algo']}, {'-'.join(map(str, cfg['hidden']))}, {ckpt['counters']['env_steps']} env steps)")
     single_update(cfg, ckpt, args.batches)
