@@ -65,25 +65,29 @@ failed=0
 wait "$one" || failed=1
 wait "$two" || failed=1
 [ "$failed" = 0 ] || { echo "$(date -u '+%F %T') a sweep failed: see its run folder's error and submitit logs"; exit 1; }
-e_seed() {
-    (cd "$code" && python sweep.py --seeds "$1" --algos bel,td3-ensemble --parallel 2 --threads 1 $e \
-        && python sweep.py --seeds "$1" --algos td3 --threads 2 $e)
-}
-e_seed 0
-# After e's seed 0, the precision control of --matmul bf16 (results/README.md, "bf16 matmuls"), from the commit
-# that made bf16 autocast: BEL seed 0 to 200k and TD3 seed 0 to 1M at the paper's sizes, beside e's fp32 BEL seed 0
-# and item c's fp32 TD3 seed 0, on one thread each. Only on a CPU with bf16 units: elsewhere bf16 is no faster.
-bf16=$(clone 000f3fb)
-if (cd "$bf16" && python -c "import plumbing, sys; sys.exit(not plumbing.cpu_bf16())"); then
-    low="--envs HalfCheetah-v4 --seeds 0 --matmul bf16 --threads 1 $every"
-    (cd "$bf16" && python sweep.py --algos bel --total-steps 200000 --out "$out/precision-bf16-200k" $low) & one=$!
-    (cd "$bf16" && python sweep.py --algos td3 --out "$out/precision-bf16-1m" $low) & two=$!
+e_seed() {  # e_seed SEED [COMMAND]: bel beside COMMAND then td3-ensemble (1 thread each), then td3 on both
+    (cd "$code" && python sweep.py --seeds "$1" --algos bel --threads 1 $e) & one=$!
+    (${2:-true} && cd "$code" && python sweep.py --seeds "$1" --algos td3-ensemble --threads 1 $e) & two=$!
     wait "$one" || failed=1
     wait "$two" || failed=1
-    [ "$failed" = 0 ] || { echo "$(date -u '+%F %T') a bf16 sweep failed: see its run folder's error"; exit 1; }
-else
-    echo "$(date -u '+%F %T') no bf16 matrix units on this CPU: the bf16 precision control waits for one that has them"
-fi
+    [ "$failed" = 0 ] || { echo "$(date -u '+%F %T') a sweep of e failed: see its run folder's error"; exit 1; }
+    (cd "$code" && python sweep.py --seeds "$1" --algos td3 --threads 2 $e)
+}
+# The precision control of --matmul bf16 (results/README.md, "bf16 matmuls"), from the commit that made bf16
+# autocast, beside e's fp32 BEL seed 0 on the other thread: BEL seed 0 to 200k, then TD3 seed 0 to 1M (beside
+# item c's fp32 TD3 seed 0), at the paper's sizes on one thread. Only on a CPU with bf16 units: elsewhere bf16 is
+# no faster, and e's seed 0 runs without it.
+bf16=$(clone 000f3fb)
+control() {
+    local low="--envs HalfCheetah-v4 --seeds 0 --matmul bf16 --threads 1 $every"
+    if (cd "$bf16" && python -c "import plumbing, sys; sys.exit(not plumbing.cpu_bf16())"); then
+        (cd "$bf16" && python sweep.py --algos bel --total-steps 200000 --out "$out/precision-bf16-200k" $low \
+            && python sweep.py --algos td3 --out "$out/precision-bf16-1m" $low)
+    else
+        echo "$(date -u '+%F %T') no bf16 matrix units on this CPU: the bf16 precision control waits for one that has them"
+    fi
+}
+e_seed 0 control
 e_seed 1
 e_seed 2
 echo "$(date -u '+%F %T') campaign done"
