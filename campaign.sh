@@ -19,8 +19,8 @@ clone() {  # clone COMMIT: CAMPAIGN/code-COMMIT, checked out at COMMIT
     echo "$dir"
 }
 # On a new machine the campaign folder is gone: the finished runs committed in results/ count as done there.
-for name in screens-64-300k control-50k figure3a-bounded figure3bc-bounded bounded-64-1m halfcheetah-256-1m-bounded \
-        precision-bf16-200k precision-bf16-1m; do
+for name in screens-64-300k control-50k figure3a-bounded figure3bc-bounded bounded-64-1m precision-bf16-200k \
+        halfcheetah-256-1m-bf16; do
     for run in "$here/results/$name"/*__*; do
         if [ -d "$run" ] && [ ! -e "$out/$name/$(basename "$run")" ]; then
             mkdir -p "$out/$name" && cp -r "$run" "$out/$name/" && echo "$(date -u '+%F %T') $name/$(basename "$run") from results/"
@@ -39,11 +39,6 @@ screen="--seeds 0-2 --algos bel --out $out/screens-64-300k --threads 1 --total-s
 # 1M (f). Their controls (bel-no-brp, td3-ensemble, td3) are committed and unchanged.
 fig3="--seeds 0-2 --total-steps 100000 --hidden 64,64 --eval-every 5000 --eval-episodes 5 --threads 1"
 f="--seeds 0-2 --algos bel --out $out/bounded-64-1m --threads 1 --total-steps 1000000 --hidden 64,64 $every"
-# Then the paper's sizes (e): HalfCheetah-v4, every default (256-256, batch 256, fp32: bf16's numerics are not
-# shown yet), bel, td3-ensemble and td3, seed by seed so that a stopped campaign holds whole seeds: BEL and
-# TD3-Ensemble as two 1-thread runs side by side (bench.py --scaling: 301 against 279 updates/s for one 2-thread run
-# at 256-256), then TD3 alone on both threads (bench.py --scaling, AMD EPYC: its lone learner 1.47x faster on 2).
-e="--envs HalfCheetah-v4 --out $out/halfcheetah-256-1m-bounded $every"
 lane1() {
     (cd "$screens" && python sweep.py --envs Walker2d-v4 $screen \
         && python sweep.py --envs Walker2d-v4 --seeds 0 --algos bel-no-brp --out "$out/control-50k" --threads 1 \
@@ -65,28 +60,25 @@ failed=0
 wait "$one" || failed=1
 wait "$two" || failed=1
 [ "$failed" = 0 ] || { echo "$(date -u '+%F %T') a sweep failed: see its run folder's error and submitit logs"; exit 1; }
+# Then the paper's sizes (e): HalfCheetah-v4, every default (256-256, batch 256), bel, td3-ensemble and td3, in
+# bf16 (--matmul bf16, from the commit that made it; results/README.md, "bf16 matmuls": its precision control is
+# BEL seed 0 to 200k in both precisions, committed, and e's own TD3 seed 0 beside item c's fp32 run). Seed by seed,
+# so that a stopped campaign holds whole seeds: BEL and TD3-Ensemble as two 1-thread runs side by side (bench.py
+# --scaling --matmul bf16: 294 updates/s in all against 229 for one 2-thread run), then TD3 alone on both threads
+# (its lone learner 1.29x faster on 2). Seed 0's TD3 runs first, on one thread beside BEL, as the control.
+bf16=$(clone 000f3fb)
+e="--envs HalfCheetah-v4 --matmul bf16 --out $out/halfcheetah-256-1m-bf16 $every"
+(cd "$bf16" && python -c "import plumbing, sys; sys.exit(not plumbing.cpu_bf16())") \
+    || echo "$(date -u '+%F %T') no bf16 matrix units on this CPU: e rounds as elsewhere, more slowly than in fp32"
 e_seed() {  # e_seed SEED [COMMAND]: bel beside COMMAND then td3-ensemble (1 thread each), then td3 on both
-    (cd "$code" && python sweep.py --seeds "$1" --algos bel --threads 1 $e) & one=$!
-    (${2:-true} && cd "$code" && python sweep.py --seeds "$1" --algos td3-ensemble --threads 1 $e) & two=$!
+    (cd "$bf16" && python sweep.py --seeds "$1" --algos bel --threads 1 $e) & one=$!
+    (${2:-true} && cd "$bf16" && python sweep.py --seeds "$1" --algos td3-ensemble --threads 1 $e) & two=$!
     wait "$one" || failed=1
     wait "$two" || failed=1
     [ "$failed" = 0 ] || { echo "$(date -u '+%F %T') a sweep of e failed: see its run folder's error"; exit 1; }
-    (cd "$code" && python sweep.py --seeds "$1" --algos td3 --threads 2 $e)
+    (cd "$bf16" && python sweep.py --seeds "$1" --algos td3 --threads 2 $e)
 }
-# The precision control of --matmul bf16 (results/README.md, "bf16 matmuls"), from the commit that made bf16
-# autocast, beside e's fp32 BEL seed 0 on the other thread: BEL seed 0 to 200k, then TD3 seed 0 to 1M (beside
-# item c's fp32 TD3 seed 0), at the paper's sizes on one thread. Only on a CPU with bf16 units: elsewhere bf16 is
-# no faster, and e's seed 0 runs without it.
-bf16=$(clone 000f3fb)
-control() {
-    local low="--envs HalfCheetah-v4 --seeds 0 --matmul bf16 --threads 1 $every"
-    if (cd "$bf16" && python -c "import plumbing, sys; sys.exit(not plumbing.cpu_bf16())"); then
-        (cd "$bf16" && python sweep.py --algos bel --total-steps 200000 --out "$out/precision-bf16-200k" $low \
-            && python sweep.py --algos td3 --out "$out/precision-bf16-1m" $low)
-    else
-        echo "$(date -u '+%F %T') no bf16 matrix units on this CPU: the bf16 precision control waits for one that has them"
-    fi
-}
+control() { (cd "$bf16" && python sweep.py --seeds 0 --algos td3 --threads 1 $e); }
 e_seed 0 control
 e_seed 1
 e_seed 2
