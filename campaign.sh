@@ -61,25 +61,26 @@ wait "$one" || failed=1
 wait "$two" || failed=1
 [ "$failed" = 0 ] || { echo "$(date -u '+%F %T') a sweep failed: see its run folder's error and submitit logs"; exit 1; }
 # Then the paper's sizes (e): HalfCheetah-v4, every default (256-256, batch 256), bel, td3-ensemble and td3, in
-# bf16 (--matmul bf16, from the commit that made it; results/README.md, "bf16 matmuls": its precision control is
-# BEL seed 0 to 200k in both precisions, committed, and e's own TD3 seed 0 beside item c's fp32 run). Seed by seed,
-# so that a stopped campaign holds whole seeds: BEL and TD3-Ensemble as two 1-thread runs side by side (bench.py
-# --scaling --matmul bf16: 294 updates/s in all against 229 for one 2-thread run), then TD3 alone on both threads
-# (its lone learner 1.29x faster on 2). Seed 0's TD3 runs first, on one thread beside BEL, as the control.
+# bf16 (--matmul bf16, from the commit that made it). Its precision control (results/README.md, "bf16 matmuls") is
+# BEL seed 0 to 200k in both precisions, committed, and e's own TD3 seed 0, which runs first, beside item c's fp32
+# run. Then seed by seed, so that a stopped campaign holds whole seeds: BEL and TD3-Ensemble as two 1-thread runs
+# side by side (bench.py --scaling --matmul bf16: 294 updates/s in all against 229 for one 2-thread run), then TD3
+# alone on both threads (its lone learner 1.29x faster on 2).
 bf16=$(clone 000f3fb)
 e="--envs HalfCheetah-v4 --matmul bf16 --out $out/halfcheetah-256-1m-bf16 $every"
 (cd "$bf16" && python -c "import plumbing, sys; sys.exit(not plumbing.cpu_bf16())") \
     || echo "$(date -u '+%F %T') no bf16 matrix units on this CPU: e rounds as elsewhere, more slowly than in fp32"
-e_seed() {  # e_seed SEED [COMMAND]: bel beside COMMAND then td3-ensemble (1 thread each), then td3 on both
+td3() { (cd "$bf16" && python sweep.py --seeds "$1" --algos td3 --threads 2 $e); }
+e_seed() {  # e_seed SEED: bel beside td3-ensemble (1 thread each), then td3 on both threads
     (cd "$bf16" && python sweep.py --seeds "$1" --algos bel --threads 1 $e) & one=$!
-    (${2:-true} && cd "$bf16" && python sweep.py --seeds "$1" --algos td3-ensemble --threads 1 $e) & two=$!
+    (cd "$bf16" && python sweep.py --seeds "$1" --algos td3-ensemble --threads 1 $e) & two=$!
     wait "$one" || failed=1
     wait "$two" || failed=1
     [ "$failed" = 0 ] || { echo "$(date -u '+%F %T') a sweep of e failed: see its run folder's error"; exit 1; }
-    (cd "$bf16" && python sweep.py --seeds "$1" --algos td3 --threads 2 $e)
+    td3 "$1"
 }
-control() { (cd "$bf16" && python sweep.py --seeds 0 --algos td3 --threads 1 $e); }
-e_seed 0 control
+td3 0
+e_seed 0
 e_seed 1
 e_seed 2
 echo "$(date -u '+%F %T') campaign done"
