@@ -2725,7 +2725,8 @@ def test_gpu_tests_are_skipped_cleanly_without_cuda():
     skips each with its reason, exit code 0."""
     code = ("import sys, torch, pytest; torch.cuda.is_available = lambda: False; "
             "sys.exit(pytest.main(['-m', 'cuda', '-q', '-rs', '-p', 'no:cacheprovider', 'test_bel.py']))")
-    proc = subprocess.run([sys.executable, "-c", code], cwd=HERE, capture_output=True, text=True, timeout=300)
+    env = {k: v for k, v in os.environ.items() if k != "PYTEST_ADDOPTS"}  # options of an outer run change the summary
+    proc = subprocess.run([sys.executable, "-c", code], cwd=HERE, env=env, capture_output=True, text=True, timeout=300)
     gpu_tests = [name for name in globals() if name.startswith("test_cuda_")]
     assert proc.returncode == 0, proc.stdout[-2000:]
     assert f"{len(gpu_tests)} skipped" in proc.stdout and "needs a CUDA device; torch sees none" in proc.stdout
