@@ -129,7 +129,7 @@ class Population:
                            tau=args.tau, policy_noise=args.policy_noise, noise_clip=args.noise_clip,
                            batch_size=args.batch_size, matmul=args.matmul, device=args.device)
         self.lengths, self.since_tell = [], 0
-        self.btt_targets, self.brp_targets, self.brp_stats = [None] * n, [None] * n, [{}] * n
+        self.btt_targets, self.brp_targets, self.brp_stats = [None] * n, [None] * n, [{} for _ in range(n)]
         if self.run.state is not None:
             self.load(self.run.state)
         verb = f"resuming at {self.run.env_steps} env steps" if args.resume else "starting"
@@ -303,7 +303,7 @@ def train(args):
                 try:
                     children, brp_targets = brp(pop.center, states, n, args.brp_max_delta, generator=pop.main_gen,
                                                 step=args.brp_step, sens=sens)
-                except RuntimeError as e:  # a non-finite center: the run cannot go on
+                except RuntimeError as e:  # a non-finite center, or a band BRP cannot resolve: the run cannot go on
                     raise RunError(f"generation {run.generation}: {e}") from None
                 btt_targets = stratified_targets(n, args.btt_max_delta, pop.main_gen)
                 pop.next_generation(children, brp_targets, btt_targets, states, sens)

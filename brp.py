@@ -81,7 +81,9 @@ def divergence(actions_a: torch.Tensor, actions_b: torch.Tensor) -> torch.Tensor
 
 
 STEPS = ("authors", "floor", "literal")
-AUTHORS_SCALE = 25.6  # the authors' Sens is 25.6 x eq. 5 (0.1 x their 256 states, from a mean-loss rescaling)
+# The authors' Sens is 25.6 x eq. 5: 0.1 x their 256 states, from a mean-loss rescaling. Fixed here, so on
+# another number of states the "authors" step is no longer exactly theirs.
+AUTHORS_SCALE = 25.6
 
 
 def step_scale(sens: torch.Tensor, step: str = "authors") -> torch.Tensor:

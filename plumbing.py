@@ -163,9 +163,9 @@ def set_threads(threads):
 
 def quiet_known_warnings():
     """Silences exactly two messages that give the user nothing to act on, and nothing else:
-    gymnasium's DeprecationWarning that a -v4 env id is out of date (the -v4 MuJoCo ids are the
-    paper's and our default), and MuJoCo's compiler warning that the 'settotalmass' attribute of
-    those envs' XML is deprecated. Every other MuJoCo warning is printed as MuJoCo prints it."""
+    gymnasium's DeprecationWarning that a -v4 env id is out of date (-v4 is our default, the closest
+    gymnasium ships to the paper's -v3), and MuJoCo's compiler warning that the 'settotalmass'
+    attribute of those envs' XML is deprecated. Every other MuJoCo warning is printed as MuJoCo prints it."""
     import mujoco
 
     warnings.filterwarnings("ignore", message=r".*The environment \S+-v4 is out of date", category=DeprecationWarning)

@@ -9,11 +9,12 @@ its own gradient, and Adam is elementwise: n members update as n separate learne
 n = 1 is plain TD3.
 
 Critic: eq. 3 with TD3's three tricks (twin critics and the smaller target Q, target networks
-updated by polyak averaging, clipped noise on the target action). Actor: eq. 4, or the per-member
-loss the caller passes (BEL passes eq. 8, `btt.btt_loss`). Defaults are the authors' BEL
-settings: lr 1e-3, the actor updated at every critic step, polyak 0.005, and target-policy noise
-0.2 clipped at 0.5 in action units, as their code has it. Fujimoto's TD3 scales both by
-max_action; td3_baseline.py (the TD3 baseline) passes them scaled.
+that lag the critics by polyak averaging, clipped noise on the target action). Actor: eq. 4, or
+the per-member loss the caller passes (BEL passes eq. 8, `btt.btt_loss`). Defaults are the
+authors' BEL settings: lr 1e-3, polyak 0.005, target-policy noise 0.2 clipped at 0.5 in action
+units, and the actor and targets updated at every critic step (policy_delay=1), as their code has
+it. Fujimoto's TD3 updates them every second step and scales the two noises by max_action;
+td3_baseline.py (the TD3 baseline) passes his settings.
 
 This file needs only torch and numpy: copy it alone, and `TD3(obs_dim, act_dim, low, high)` is one
 plain TD3 learner.
