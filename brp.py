@@ -113,7 +113,8 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
     bisect: d(r) is continuous with d(0) = 0, so the bracket always holds a solution. With the
     literal step a parameter of tiny sensitivity takes a huge step, and d(r) can then be too steep
     for float32 to resolve the band: after `max_evals` forward passes a new z is drawn (line 4
-    again), up to `directions` of them; then RuntimeError.
+    again), up to `directions` of them; then RuntimeError. That huge step can also overflow
+    float32 at a large r: a divergence that is not finite counts as above the target.
     """
     if target < 0 or eps <= 0:
         raise ValueError(f"perturb needs target >= 0 and eps > 0, got target={target}, eps={eps}")
@@ -127,6 +128,8 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
     theta = parameters_to_vector(actor.parameters()).detach()
     with torch.no_grad():
         center_actions = actor(states)
+    if not (torch.isfinite(theta).all() and torch.isfinite(center_actions).all()):
+        raise RuntimeError("BRP needs a finite center: its parameters or its actions on BRP's states are not finite")
 
     def d(direction, r):
         with torch.no_grad():
@@ -143,11 +146,8 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
             r = r * target / dr
             dr, evals = d(direction, r), evals + 1
         lo = hi = None
-        while not abs(dr - target) <= eps:  # also true for a NaN divergence, which the check below reports
-            if not math.isfinite(dr):
-                raise RuntimeError(f"BRP reached a non-finite divergence ({dr}) at scale {r:.3g}; the center's "
-                                   "parameters or sensitivities are not finite")
-            if dr < target:
+        while not abs(dr - target) <= eps:
+            if dr < target:  # False for NaN and inf: an overflowing scale is too large
                 lo = r
             else:
                 hi = r
@@ -165,7 +165,11 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
     scale = step_scale(sens, step)
     for _ in range(directions):
         z = torch.randn(theta.shape, generator=generator, dtype=theta.dtype).to(theta.device)
-        dr = search(z * scale)
+        direction = z * scale
+        if not torch.isfinite(direction).all():
+            raise RuntimeError(f"BRP's {step} step is not finite for some parameters: their sensitivities are not "
+                               "finite, or too small for 1 / Sens in float32; the bounded \"authors\" step has no 1 / Sens")
+        dr = search(direction)
         if abs(dr - target) <= eps:
             return child
     raise RuntimeError(f"BRP could not reach divergence {target:.4g} +- {eps:.1g} along {directions} random "

@@ -769,6 +769,32 @@ def test_perturb_direction_is_r_z_times_the_step_scale(step, scale_of):
     assert abs(eq7_numpy(actor, child, states) - 0.3) <= 1e-4
 
 
+def test_perturb_literal_step_backs_off_an_overflow():
+    """Eq. 6 taken literally on tiny sensitivities: at the first scale tried (r = 1) the step overflows
+    float32 and the offspring's actions are not finite; the search counts that as too far, shrinks r
+    and returns an offspring within eps. A step that is itself not finite (a NaN sensitivity) is one
+    clear error, as is a center that is not finite."""
+    actor = random_mlp(24, 2, nn.ReLU, False, dtype=torch.float32)
+    states = torch.randn(64, 5, generator=torch.Generator().manual_seed(25))
+    sens = torch.full(flat(actor).shape, 1e-30)
+    g = torch.Generator().manual_seed(26)
+    z = torch.randn(sens.shape, generator=torch.Generator().set_state(g.get_state()))
+    at_r1 = copy.deepcopy(actor)
+    torch.nn.utils.vector_to_parameters(flat(actor) + z / sens, at_r1.parameters())
+    with torch.no_grad():
+        assert not torch.isfinite(at_r1(states)).all()
+    child = brp.perturb(actor, states, 0.3, sens, generator=g, step="literal")
+    assert torch.isfinite(flat(child)).all() and abs(eq7_numpy(actor, child, states) - 0.3) <= 5e-3
+    bad = sens.clone()
+    bad[0] = float("nan")
+    with pytest.raises(RuntimeError, match="step is not finite"):
+        brp.perturb(actor, states, 0.3, bad, generator=g, step="authors")
+    with torch.no_grad():
+        actor[0].bias[0] = float("nan")
+    with pytest.raises(RuntimeError, match="needs a finite center"):
+        brp.perturb(actor, states, 0.3, sens, generator=g, step="literal")
+
+
 def test_perturb_draws_a_new_direction_when_a_search_runs_out():
     """Algorithm 1 line 4 again: a direction whose search ends outside the band within max_evals
     forward passes (here the first 20 divergences are made too large) is replaced by the next z of
@@ -1795,7 +1821,7 @@ def test_brp_that_cannot_go_on_is_one_line_and_exit_1(cause, tmp_path, capsys, m
         bel.main(TINY + extra + ["--out", str(tmp_path)])
     err = capsys.readouterr().err.strip().splitlines()
     assert exit_info.value.code == 1 and len(err) == 1, err
-    expected = "could not reach divergence" if cause == "unreachable target" else "non-finite divergence"
+    expected = "could not reach divergence" if cause == "unreachable target" else "needs a finite center"
     assert err[0].startswith("bel.py: error: generation 0: BRP") and expected in err[0], err[0]
     run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
     assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["counters"]["env_steps"] == 400
