@@ -303,7 +303,7 @@ def train(args):
                 try:
                     children, brp_targets = brp(pop.center, states, n, args.brp_max_delta, generator=pop.main_gen,
                                                 step=args.brp_step, sens=sens)
-                except RuntimeError as e:  # a non-finite center, or a band BRP cannot resolve: the run cannot go on
+                except RuntimeError as e:  # a non-finite center or step, or a band BRP cannot resolve: the run cannot go on
                     raise RunError(f"generation {run.generation}: {e}") from None
                 btt_targets = stratified_targets(n, args.btt_max_delta, pop.main_gen)
                 pop.next_generation(children, brp_targets, btt_targets, states, sens)

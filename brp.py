@@ -114,7 +114,8 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
     literal step a parameter of tiny sensitivity takes a huge step, and d(r) can then be too steep
     for float32 to resolve the band: after `max_evals` forward passes a new z is drawn (line 4
     again), up to `directions` of them; then RuntimeError. That huge step can also overflow
-    float32 at a large r: a divergence that is not finite counts as above the target.
+    float32 at the first scales tried: a divergence that is not finite (NaN or inf) counts as
+    above the target.
     """
     if target < 0 or eps <= 0:
         raise ValueError(f"perturb needs target >= 0 and eps > 0, got target={target}, eps={eps}")
@@ -129,7 +130,8 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
     with torch.no_grad():
         center_actions = actor(states)
     if not (torch.isfinite(theta).all() and torch.isfinite(center_actions).all()):
-        raise RuntimeError("BRP needs a finite center: its parameters or its actions on BRP's states are not finite")
+        raise RuntimeError("BRP needs a finite center: its parameters or its actions on BRP's states are not "
+                           "finite, so the training that made it diverged")
 
     def d(direction, r):
         with torch.no_grad():
@@ -137,12 +139,13 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
             return metric(child(states), center_actions).item()
 
     def search(direction):
-        """The divergence at the last scale tried: within the band, or the budget ran out."""
+        """The divergence at the last scale tried: within the band, or the budget ran out (then it
+        may be NaN or inf)."""
         # Bracket: lo with d < target, hi with d > target. d is about linear in small r, so the
         # first guess is rescaled once before doubling or halving.
         r, evals = 1.0, 1
         dr = d(direction, r)
-        if 0 < dr:
+        if 0 < dr < math.inf:
             r = r * target / dr
             dr, evals = d(direction, r), evals + 1
         lo = hi = None
@@ -167,8 +170,9 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
         z = torch.randn(theta.shape, generator=generator, dtype=theta.dtype).to(theta.device)
         direction = z * scale
         if not torch.isfinite(direction).all():
-            raise RuntimeError(f"BRP's {step} step is not finite for some parameters: their sensitivities are not "
-                               "finite, or too small for 1 / Sens in float32; the bounded \"authors\" step has no 1 / Sens")
+            why = ("1 / Sens overflows float32 on parameters of tiny sensitivity; the bounded \"authors\" step "
+                   "does not" if step == "literal" else "the center's sensitivities are not finite")
+            raise RuntimeError(f"BRP's {step} step is not finite for some parameters: {why}")
         dr = search(direction)
         if abs(dr - target) <= eps:
             return child

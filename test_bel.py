@@ -769,12 +769,18 @@ def test_perturb_direction_is_r_z_times_the_step_scale(step, scale_of):
     assert abs(eq7_numpy(actor, child, states) - 0.3) <= 1e-4
 
 
-def test_perturb_literal_step_backs_off_an_overflow():
+@pytest.mark.parametrize("overflow", ["nan", "inf"])
+def test_perturb_literal_step_backs_off_an_overflow(overflow):
     """Eq. 6 taken literally on tiny sensitivities: at the first scale tried (r = 1) the step overflows
-    float32 and the offspring's actions are not finite; the search counts that as too far, shrinks r
-    and returns an offspring within eps. A step that is itself not finite (a NaN sensitivity) is one
-    clear error, as is a center that is not finite."""
-    actor = random_mlp(24, 2, nn.ReLU, False, dtype=torch.float32)
+    float32, and eq. 7 on the offspring is NaN (inf - inf inside a deeper net) or inf (one linear
+    layer, whose squared action changes overflow); the search counts that as too far, shrinks r and returns an offspring along the first z
+    within eps. A step that is itself not finite (a NaN sensitivity) is one clear error, as is a
+    center that is not finite."""
+    if overflow == "nan":
+        actor = random_mlp(24, 2, nn.ReLU, False, dtype=torch.float32)
+    else:
+        torch.manual_seed(24)
+        actor = nn.Sequential(nn.Linear(5, 3))
     states = torch.randn(64, 5, generator=torch.Generator().manual_seed(25))
     sens = torch.full(flat(actor).shape, 1e-30)
     g = torch.Generator().manual_seed(26)
@@ -782,9 +788,12 @@ def test_perturb_literal_step_backs_off_an_overflow():
     at_r1 = copy.deepcopy(actor)
     torch.nn.utils.vector_to_parameters(flat(actor) + z / sens, at_r1.parameters())
     with torch.no_grad():
-        assert not torch.isfinite(at_r1(states)).all()
+        sq = ((at_r1(states) - actor(states)) ** 2).mean().item()  # eq. 7 squared, in float32
+    assert math.isnan(sq) if overflow == "nan" else sq == math.inf
     child = brp.perturb(actor, states, 0.3, sens, generator=g, step="literal")
     assert torch.isfinite(flat(child)).all() and abs(eq7_numpy(actor, child, states) - 0.3) <= 5e-3
+    r = (flat(child) - flat(actor)).double() / (z.double() / sens.double())  # one r along the first z
+    torch.testing.assert_close(r, torch.full_like(r, r.mean().item()), rtol=1e-3, atol=0)
     bad = sens.clone()
     bad[0] = float("nan")
     with pytest.raises(RuntimeError, match="step is not finite"):
