@@ -42,7 +42,7 @@ def build_parser():
     p.add_argument("--n-offspring", type=int, default=5, help="population size lambda")
     p.add_argument("--brp-max-delta", type=float, default=0.1, help="Delta_max of BRP targets; 0: no BRP")
     p.add_argument("--brp-step", choices=STEPS, default="authors",
-                   help="eq. 6's step: delta / (25.6 Sens + 1) as the authors' code, SM-G-SUM's floor max(Sens, 0.01), "
+                   help="eq. 6's step: delta / (0.1 N Sens + 1) on N --brp-states as the authors' code, SM-G-SUM's floor max(Sens, 0.01), "
                         "or delta / Sens as printed (unbounded; brp.py)")
     p.add_argument("--btt-max-delta", type=float, default=1.0, help="Delta_max of BTT targets")
     p.add_argument("--alpha", type=float, default=1.0, help="weight of the BTT term in eq. 8; 0: no BTT")

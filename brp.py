@@ -13,8 +13,8 @@ the search states takes a huge step. On three actors trained without BRP (HalfCh
 ||theta~ - theta||^2 on the 1% least sensitive parameters, with entries up to 3,250; those
 parameters act on rare states the critic's gradient seldom sees, recombination carries them into
 the center, and over 1M env steps its weights reach 1e3-3e5. The default step is therefore the
-authors' code's, delta / (25.6 Sens + 1) (their Sens is 25.6 x eq. 5; the + 1 caps the step where
-Sens is tiny): on the same actors its largest entry is 0.28-1.0 on average, 1.7-3.1% of its square
+authors' code's, delta / (0.1 N Sens + 1) on N states, 25.6 Sens + 1 on their 256 (their Sens is
+0.1 N x eq. 5; the + 1 caps the step where Sens is tiny): on the same actors its largest entry is 0.28-1.0 on average, 1.7-3.1% of its square
 lies on those parameters, and the divergence on held-out states is 0.8-2.3x the target (bench.py --brp).
 
 Works on any `nn.Module` that is an MLP of `nn.Linear` layers and elementwise activations
@@ -81,20 +81,21 @@ def divergence(actions_a: torch.Tensor, actions_b: torch.Tensor) -> torch.Tensor
 
 
 STEPS = ("authors", "floor", "literal")
-# The authors' Sens is 25.6 x eq. 5: 0.1 x their 256 states, from a mean-loss rescaling. Fixed here, so on
-# another number of states the "authors" step is no longer exactly theirs.
-AUTHORS_SCALE = 25.6
+# The authors' Sens is 0.1 N x eq. 5 on N states (25.6 on their 256): an output gradient of 0.1 and a
+# mean loss rescaled by N.
+AUTHORS_SCALE_PER_STATE = 0.1
 
 
-def step_scale(sens: torch.Tensor, step: str = "authors") -> torch.Tensor:
+def step_scale(sens: torch.Tensor, step: str = "authors", n_states: int = 256) -> torch.Tensor:
     """Eq. 6's 1 / Sens, per parameter, in one of three forms (the offspring is theta + r z * scale).
 
-    authors  1 / (25.6 Sens + 1), the authors' code: the step of an insensitive parameter is capped
+    authors  1 / (0.1 n_states Sens + 1), the authors' code (25.6 Sens + 1 on their 256 states): the
+             step of an insensitive parameter is capped
     floor    1 / max(Sens, 0.01), and 1 where Sens = 0: SM-G-SUM's floor in PDERL's safe mutation
     literal  1 / Sens, eq. 6 as printed (0 where Sens = 0, which cannot move the actions anyway)
     """
     if step == "authors":
-        return 1 / (AUTHORS_SCALE * sens + 1)
+        return 1 / (AUTHORS_SCALE_PER_STATE * n_states * sens + 1)
     if step == "floor":
         return torch.where(sens > 0, 1 / sens.clamp(min=0.01), torch.ones_like(sens))
     if step == "literal":
@@ -165,7 +166,7 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
             dr, evals = d(direction, r), evals + 1
         return dr
 
-    scale = step_scale(sens, step)
+    scale = step_scale(sens, step, len(states))
     for _ in range(directions):
         z = torch.randn(theta.shape, generator=generator, dtype=theta.dtype).to(theta.device)
         direction = z * scale

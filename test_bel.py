@@ -732,12 +732,12 @@ def test_perturb_reaches_target_divergence(actor_index, name, eps_index, eps):
 
 @pytest.mark.parametrize("step, scale_of", [
     ("literal", lambda sens: [1 / x if x > 0 else 0.0 for x in sens]),
-    ("authors", lambda sens: [1 / (25.6 * x + 1) for x in sens]),
+    ("authors", lambda sens: [1 / (0.1 * 64 * x + 1) for x in sens]),  # 0.1 x the 64 states
     ("floor", lambda sens: [1 / max(x, 0.01) if x > 0 else 1.0 for x in sens])])
 def test_perturb_direction_is_r_z_times_the_step_scale(step, scale_of):
     """Eq. 6: child = theta + r z * scale(Sens), z ~ N(0, I), one r for every parameter, with scale
     1 / Sens as printed (parameters with sens = 0, here a dead ReLU unit's, stay put), the authors'
-    1 / (25.6 Sens + 1), or SM-G-SUM's 1 / max(Sens, 0.01) (1 at Sens = 0); scales written per entry here."""
+    1 / (0.1 N Sens + 1) on N states, or SM-G-SUM's 1 / max(Sens, 0.01) (1 at Sens = 0); scales written per entry here."""
     torch.manual_seed(5)
     actor = nn.Sequential(nn.Linear(4, 6), nn.ReLU(), nn.Linear(6, 6), nn.ReLU(), nn.Linear(6, 2)).double()
     with torch.no_grad():
@@ -823,7 +823,7 @@ def test_perturb_draws_a_new_direction_when_a_search_runs_out():
 
     child = brp.perturb(actor, states, 0.3, eps=1e-4, generator=g, max_evals=20, metric=too_large_at_first)
     assert abs(eq7_numpy(actor, child, states) - 0.3) <= 1e-4 and len(calls) > 20
-    scaled = (flat(child) - flat(actor)) * (25.6 * sens + 1)  # r z for the default (authors') step
+    scaled = (flat(child) - flat(actor)) * (0.1 * 64 * sens + 1)  # r z for the default (authors') step on 64 states
     assert float(torch.corrcoef(torch.stack([scaled, z2]))[0, 1]) > 0.999999
     assert abs(float(torch.corrcoef(torch.stack([scaled, z1]))[0, 1])) < 0.5
     g = torch.Generator().manual_seed(24)
