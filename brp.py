@@ -14,8 +14,9 @@ the search states takes a huge step. On three actors trained without BRP (HalfCh
 parameters act on rare states the critic's gradient seldom sees, recombination carries them into
 the center, and over 1M env steps its weights reach 1e3-3e5. The default step is therefore the
 authors' code's, delta / (0.1 N Sens + 1) on N states, 25.6 Sens + 1 on their 256 (their Sens is
-0.1 N x eq. 5; the + 1 caps the step where Sens is tiny): on the same actors its largest entry is 0.28-1.0 on average, 1.7-3.1% of its square
-lies on those parameters, and the divergence on held-out states is 0.8-2.3x the target (bench.py --brp).
+0.1 N x eq. 5; the + 1 caps the step where Sens is tiny): on the same actors its largest entry is
+0.28-1.0 on average, 1.7-3.1% of its square lies on those parameters, and the divergence on
+held-out states is 0.8-2.3x the target (bench.py --brp).
 
 Works on any `nn.Module` that is an MLP of `nn.Linear` layers and elementwise activations
 (each sample's output depends on that sample alone).

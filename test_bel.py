@@ -773,8 +773,8 @@ def test_perturb_direction_is_r_z_times_the_step_scale(step, scale_of):
 def test_perturb_literal_step_backs_off_an_overflow(overflow):
     """Eq. 6 taken literally on tiny sensitivities: at the first scale tried (r = 1) the step overflows
     float32, and eq. 7 on the offspring is NaN (inf - inf inside a deeper net) or inf (one linear
-    layer, whose squared action changes overflow); the search counts that as too far, shrinks r and returns an offspring along the first z
-    within eps. A step that is itself not finite (a NaN sensitivity) is one clear error, as is a
+    layer, whose squared action changes overflow); the search counts that as too far, shrinks r
+    and returns an offspring along the first z within eps. A step that is itself not finite (a NaN sensitivity) is one clear error, as is a
     center that is not finite."""
     if overflow == "nan":
         actor = random_mlp(24, 2, nn.ReLU, False, dtype=torch.float32)
