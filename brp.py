@@ -162,7 +162,9 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
                 r = 2.0 * r
             else:
                 r = 0.5 * r
-            if evals >= max_evals or r > 1e10:
+            # Only a scale doubled past 1e10 gives up early (d saturates below the target); once
+            # hi is known, the band lies below it at any scale.
+            if evals >= max_evals or (hi is None and r > 1e10):
                 break
             dr, evals = d(direction, r), evals + 1
         return dr

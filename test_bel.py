@@ -804,6 +804,29 @@ def test_perturb_literal_step_backs_off_an_overflow(overflow):
         brp.perturb(actor, states, 0.3, sens, generator=g, step="literal")
 
 
+def test_perturb_bisects_down_from_a_first_guess_above_1e10():
+    """A metric quadratic in r, c d(r)^2 with d eq. 7 of a linear actor (exactly r d(1)), whose target
+    needs r* = 1e11: the first guess r = target / m(1) lands at 1e22, far above, and the search halves
+    and bisects down to r* along the first z, instead of giving up there as if doubling."""
+    torch.manual_seed(27)
+    actor = nn.Sequential(nn.Linear(5, 3)).double()
+    states = torch.randn(64, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(28))
+    sens = torch.ones(flat(actor).shape, dtype=torch.float64)  # the literal step is then z itself
+    g = torch.Generator().manual_seed(29)
+    z = torch.randn(sens.shape, generator=torch.Generator().set_state(g.get_state()), dtype=torch.float64)
+    w = z[:15].reshape(3, 5).numpy()
+    b = z[15:].numpy()
+    d1_sq = float(np.mean((states.numpy() @ w.T + b) ** 2))  # eq. 7 squared at r = 1, by hand
+    target, r_star, eps = 0.3, 1e11, 5e-3
+    c = target / (d1_sq * r_star ** 2)
+    child = brp.perturb(actor, states, target, sens, eps=eps, generator=g, step="literal",
+                        metric=lambda a, b: c * ((a - b) ** 2).mean())
+    r = ((flat(child) - flat(actor)) / z).numpy()
+    assert np.allclose(r, r.mean(), rtol=1e-9, atol=0)  # one r along the first z
+    assert abs(c * d1_sq * r.mean() ** 2 - target) <= eps
+    assert abs(r.mean() / r_star - 1) <= eps / target
+
+
 def test_perturb_draws_a_new_direction_when_a_search_runs_out():
     """Algorithm 1 line 4 again: a direction whose search ends outside the band within max_evals
     forward passes (here the first 20 divergences are made too large) is replaced by the next z of
