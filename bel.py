@@ -80,7 +80,8 @@ def parse_args(argv=None):
     check_args(args, at_least_1=("n_offspring", "total_steps", "warmup_steps", "eval_every", "eval_episodes",
                                  "batch_size", "buffer_size", "brp_states", "episodes", "video_steps"),
                non_negative=("seed", "brp_max_delta", "btt_max_delta", "alpha", "expl_noise", "policy_noise", "noise_clip"),
-               positive=("sigma", "lr"), optional_at_least_1=("threads", "max_episode_steps"))
+               positive=("sigma", "lr"), optional_at_least_1=("threads", "max_episode_steps"),
+               unit_interval=("gamma", "tau"))
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError(f"{args.resume} was made with --device cuda and torch sees no CUDA device here; resume it "
                          "where CUDA is" if args.resume else
@@ -137,7 +138,8 @@ class Population:
               f"{args.device} ({threads} threads): {verb} -> {self.run.dir}", flush=True)
 
     def warm_up(self):
-        """Uniformly random actions into the shared buffer; then the (random) center's evaluation."""
+        """Uniformly random actions into the shared buffer; then the (random) center's evaluation, if one
+        is due by then."""
         obs, steps = self.warmup_env.reset()[0], []
         while self.run.env_steps < min(self.args.warmup_steps, self.args.total_steps):
             action = random_action(self.warmup_env.action_space, self.main_gen).numpy()

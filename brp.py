@@ -121,6 +121,9 @@ def perturb(actor: nn.Module, states: torch.Tensor, target: float, sens: torch.T
     """
     if target < 0 or eps <= 0:
         raise ValueError(f"perturb needs target >= 0 and eps > 0, got target={target}, eps={eps}")
+    if max_evals < 1 or directions < 1:
+        raise ValueError(f"perturb needs max_evals >= 1 and directions >= 1, got max_evals={max_evals}, "
+                         f"directions={directions}")
     if step not in STEPS:
         raise ValueError(f"step must be one of {', '.join(STEPS)}, got {step!r}")
     child = copy.deepcopy(actor)

@@ -1,9 +1,9 @@
 """Behavior-Targeted Training (BTT), section 4.3: eq. 8.
 
 An offspring is trained with the TD3 actor loss plus a Gaussian "potential well" that holds its
-divergence to the center (eq. 7) near a sampled target. Every function takes one policy's
-tensors, [states, ...], or a population's, [members, states, ...] with one target per member,
-and then returns one loss per member.
+divergence to the center (eq. 7) near a sampled target. btt_penalty and btt_actor_loss take one
+policy's tensors, [states, ...], or a population's, [members, states, ...] with one target per
+member, and then return one loss per member; btt_loss wraps them as a td3.TD3 actor loss.
 """
 import math
 

@@ -133,7 +133,7 @@ def positive_ints(text):
     return sizes
 
 
-def check_args(args, at_least_1=(), non_negative=(), positive=(), optional_at_least_1=()):
+def check_args(args, at_least_1=(), non_negative=(), positive=(), optional_at_least_1=(), unit_interval=()):
     """The range checks: each failure names its option."""
     flag = lambda name: "--" + name.replace("_", "-")  # noqa: E731
     for name in at_least_1 + tuple(k for k in optional_at_least_1 if getattr(args, k) is not None):
@@ -145,6 +145,9 @@ def check_args(args, at_least_1=(), non_negative=(), positive=(), optional_at_le
     for name in positive:
         if not getattr(args, name) > 0:
             raise UsageError(f"{flag(name)} must be > 0, got {getattr(args, name)}")
+    for name in unit_interval:
+        if not 0 <= getattr(args, name) <= 1:
+            raise UsageError(f"{flag(name)} must be in [0, 1], got {getattr(args, name)}")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -196,7 +199,7 @@ def make_env(env_id, max_episode_steps=None, **kwargs):
         kwargs["max_episode_steps"] = max_episode_steps
     try:
         env = gym.make(env_id, **kwargs)
-    except gym.error.Error as e:
+    except (gym.error.Error, ImportError) as e:  # ImportError: a "module:Env" id whose module is missing
         raise UsageError(f"cannot make env {env_id!r}: {e} (try --env HalfCheetah-v4)") from None
     space = env.action_space
     if not isinstance(space, gym.spaces.Box):

@@ -33,7 +33,8 @@ def distill(center: nn.Module, actors: list, returns, states: torch.Tensor, *, n
     """Eq. 9: the center as student of the ranked offspring, L = sum_k sum_i w_i |pi(s_k) - pi_i(s_k)|^2.
 
     The teachers' actions on `states` are the demonstrations. We take `n_steps` Adam steps at
-    `lr` on minibatches of `batch_size` states, starting from the current center (the paper gives
+    `lr` on minibatches of `batch_size` states, the sum over k a mean over the minibatch (the same
+    steps under Adam, up to its epsilon), starting from the current center (the paper gives
     neither; 1000 steps at 1e-3 bring the student within a small fraction of the loss floor on
     the paper's network sizes, at about a second per generation).
     """

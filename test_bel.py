@@ -919,12 +919,15 @@ def test_brp_offspring_have_independent_directions(monkeypatch):
     assert not any(torch.equal(flat(same[i]), flat(same[j])) for i in range(3) for j in range(i))
 
 
-def test_perturb_rejects_a_negative_target_and_eps_not_positive():
+def test_perturb_rejects_bad_arguments():
     actor = td3_actor(46, hidden=(8, 8))
     states = torch.randn(8, 17)
     for target, eps, message in [(-0.1, 5e-3, "target=-0.1"), (0.1, 0.0, "eps=0.0"), (0.1, -1e-3, "eps=-0.001")]:
         with pytest.raises(ValueError, match=re.escape(message)):
             brp.perturb(actor, states, target, eps=eps)
+    for kwargs, message in [({"directions": 0}, "directions=0"), ({"max_evals": 0}, "max_evals=0")]:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            brp.perturb(actor, states, 0.1, **kwargs)
 
 
 @pytest.mark.parametrize("seed", range(20))
@@ -1561,6 +1564,9 @@ def test_set_threads_flushes_subnormals_on_every_thread(setup, flushed):
     (["--hidden", "256,abc"], "--hidden"),
     (["--threads", "0"], "--threads"),
     (["--seed", "-1"], "--seed must be >= 0"),
+    (["--env", "nosuchmodule:Bar-v0"], "cannot make env 'nosuchmodule:Bar-v0': No module named 'nosuchmodule'"),
+    (["--tau", "1.5"], "--tau must be in [0, 1], got 1.5"),
+    (["--gamma", "-0.5"], "--gamma must be in [0, 1], got -0.5"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     """Bad input: one line on stderr that names the problem, exit code 2, no run folder."""
