@@ -132,7 +132,7 @@ class Population:
         self.lengths, self.since_tell = [], 0
         self.btt_targets, self.brp_targets, self.brp_stats = [None] * n, [None] * n, [{} for _ in range(n)]
         if self.run.state is not None:
-            self.load(self.run.state)
+            self.run.restore(self.load)
         verb = f"resuming at {self.run.env_steps} env steps" if args.resume else "starting"
         print(f"{self.run.algo} on {args.env}, lambda={n}, {args.total_steps} env steps, one batched learner on "
               f"{args.device} ({threads} threads): {verb} -> {self.run.dir}", flush=True)
@@ -249,9 +249,9 @@ class Population:
         b = state["buffer"]
         self.buffer.data[:b["size"]] = b["data"]
         self.buffer.size, self.buffer.ptr = b["size"], b["ptr"]
-        for gen, s in zip(self.generators(), state["generators"]):
+        for gen, s in zip(self.generators(), state["generators"], strict=True):
             gen.set_state(s)
-        for env, s in zip([self.eval_env, *self.envs], state["env_rngs"]):
+        for env, s in zip([self.eval_env, *self.envs], state["env_rngs"], strict=True):
             env_rng(env).state = s
         for k, v in state["generation"].items():
             setattr(self, k, v)

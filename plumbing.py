@@ -544,6 +544,16 @@ class Run:
             raise UsageError(f"the checkpoint {path} does not match {self.dir}/config.json ({diff})")
         return ckpt
 
+    def restore(self, load, *args):
+        """load(self.state, *args); a checkpoint that reads and matches but lacks a key or holds a tensor of
+        another shape (a hand-edited file) ends as one line, not a traceback."""
+        try:
+            load(self.state, *args)
+        except (KeyError, IndexError, RuntimeError, TypeError, ValueError) as e:
+            detail = (str(e).splitlines() or [""])[0][:200]
+            raise UsageError(f"the checkpoint {self.dir}/checkpoint.pt is incomplete ({type(e).__name__} {detail}); "
+                             "the run cannot be resumed") from None
+
     # evaluation and the console
 
     def eval_due(self):

@@ -77,7 +77,7 @@ def train(args):
     obs = env.reset(seed=env_seed)[0]
     eval_env.reset(seed=eval_seed)
     if run.state is not None:  # each checkpoint is taken at an episode's end, before its reset
-        load(run.state, agent, buffer, gen, train_gen, env, eval_env)
+        run.restore(load, agent, buffer, gen, train_gen, env, eval_env)
         obs = env.reset()[0]
     print(f"td3 on {args.env}, {args.total_steps} env steps -> {run.dir}", flush=True)
     checkpoint_due = False
@@ -127,7 +127,7 @@ def load(state, agent, buffer, gen, train_gen, env, eval_env):
     b = state["buffer"]
     buffer.data[:b["size"]] = b["data"]
     buffer.size, buffer.ptr = b["size"], b["ptr"]
-    for e, s in zip((env, eval_env), state["env_rngs"]):
+    for e, s in zip((env, eval_env), state["env_rngs"], strict=True):
         env_rng(e).state = s
 
 

@@ -1381,6 +1381,13 @@ def load_center(run_dir):
     return actor, cfg
 
 
+def exit_lines(main, argv, capsys):
+    """main(argv) must exit: its exit code and the lines it printed to stderr."""
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    return exit_info.value.code, capsys.readouterr().err.strip().splitlines()
+
+
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory):
     return tiny_run(tmp_path_factory.mktemp("first"))
@@ -1570,19 +1577,15 @@ def test_set_threads_flushes_subnormals_on_every_thread(setup, flushed):
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     """Bad input: one line on stderr that names the problem, exit code 2, no run folder."""
-    with pytest.raises(SystemExit) as exit_info:
-        bel.main(argv + ["--out", str(tmp_path)])
-    assert exit_info.value.code == 2
-    err = capsys.readouterr().err.strip().splitlines()
+    code, err = exit_lines(bel.main, argv + ["--out", str(tmp_path)], capsys)
+    assert code == 2
     assert len(err) == 1 and message in err[0] and err[0].startswith("bel.py: error:")
     assert not os.listdir(tmp_path)
 
 
 def test_td3_baseline_negative_seed_is_one_line_and_exit_2(tmp_path, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        td3_baseline.main(["--seed", "-1", "--out", str(tmp_path)])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert exit_info.value.code == 2 and err == ["td3_baseline.py: error: --seed must be >= 0, got -1"]
+    code, err = exit_lines(td3_baseline.main, ["--seed", "-1", "--out", str(tmp_path)], capsys)
+    assert code == 2 and err == ["td3_baseline.py: error: --seed must be >= 0, got -1"]
     assert not os.listdir(tmp_path)
 
 
@@ -1592,10 +1595,8 @@ def test_out_that_cannot_be_created_is_one_line_and_exit_2(script, tmp_path, cap
     blocker = tmp_path / "a_file"
     blocker.write_text("")
     main = {"bel.py": bel.main, "td3_baseline.py": td3_baseline.main}[script]
-    with pytest.raises(SystemExit) as exit_info:
-        main(["--out", str(blocker / "runs"), "--total-steps", "10"])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert exit_info.value.code == 2 and len(err) == 1 and "cannot create a run folder" in err[0], err
+    code, err = exit_lines(main, ["--out", str(blocker / "runs"), "--total-steps", "10"], capsys)
+    assert code == 2 and len(err) == 1 and "cannot create a run folder" in err[0], err
     assert "Not a directory" in err[0] and err[0].startswith(f"{script}: error:")
 
 
@@ -1606,10 +1607,8 @@ def test_out_without_permission_is_one_line_and_exit_2(code, tmp_path, capsys, m
         raise OSError(code, os.strerror(code), path)
 
     monkeypatch.setattr(plumbing.os, "makedirs", refuse)
-    with pytest.raises(SystemExit) as exit_info:
-        bel.main(TINY + ["--out", str(tmp_path)])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert exit_info.value.code == 2 and len(err) == 1 and os.strerror(code) in err[0]
+    status, err = exit_lines(bel.main, TINY + ["--out", str(tmp_path)], capsys)
+    assert status == 2 and len(err) == 1 and os.strerror(code) in err[0]
 
 
 def full_disk_at(monkeypatch, name, after=0):
@@ -1635,11 +1634,9 @@ def test_full_disk_is_one_line_exit_1_and_resume_finishes_the_run(name, first_ru
     the free space, exit code 1, no .tmp left, the last good checkpoint kept; --resume then ends the
     run as the run done in one go (first_run, the same settings)."""
     full_disk_at(monkeypatch, name, after=1)
-    with pytest.raises(SystemExit) as exit_info:
-        bel.main(TINY + ["--out", str(tmp_path)])
-    err = capsys.readouterr().err.strip().splitlines()
+    code, err = exit_lines(bel.main, TINY + ["--out", str(tmp_path)], capsys)
     run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
-    assert exit_info.value.code == 1 and len(err) == 1, err
+    assert code == 1 and len(err) == 1, err
     assert f"cannot write {os.path.join(run_dir, name)}" in err[0] and "MiB free there" in err[0]
     assert err[0].startswith("bel.py: error: ") and err[0].endswith(f"then resume with --resume {run_dir}")
     assert not [f for f in os.listdir(run_dir) if f.endswith(".tmp")]
@@ -1655,10 +1652,8 @@ def test_full_disk_on_a_csv_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     monkeypatch.setattr(csv.DictWriter, "writerow", no_space)
-    with pytest.raises(SystemExit) as exit_info:
-        bel.main(TINY + ["--out", str(tmp_path)])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert exit_info.value.code == 1 and len(err) == 1
+    code, err = exit_lines(bel.main, TINY + ["--out", str(tmp_path)], capsys)
+    assert code == 1 and len(err) == 1
     assert "eval.csv (No space left on device;" in err[0]
 
 
@@ -1791,9 +1786,11 @@ def checkpointed_runs(tmp_path_factory):
     ("other sizes", "does not match"),
     ("older format", "older bel.py"),
     ("before the bounded step", "written before BRP's step was bounded"),
+    ("no buffer", "is incomplete (KeyError 'buffer')"),
+    ("an env's RNG short", "is incomplete (ValueError"),
 ])
 def test_bad_checkpoint_is_one_line_and_exit_2(checkpointed_runs, damage, message, tmp_path, capsys):
-    """A missing, partial, mismatched or older-format checkpoint: one clear line, exit code 2."""
+    """A missing, partial, mismatched, older-format or hand-edited checkpoint: one clear line, exit code 2."""
     import shutil
     run_dir = str(tmp_path / "run")
     shutil.copytree(checkpointed_runs[0], run_dir)
@@ -1805,6 +1802,10 @@ def test_bad_checkpoint_is_one_line_and_exit_2(checkpointed_runs, damage, messag
         open(ckpt, "wb").write(data[:len(data) // 2])
     elif damage == "other sizes":
         shutil.copy(os.path.join(checkpointed_runs[1], "checkpoint.pt"), ckpt)
+    elif damage in ("no buffer", "an env's RNG short"):  # a file that reads and matches config.json
+        state = torch.load(ckpt, weights_only=False)
+        state.pop("buffer") if damage == "no buffer" else state["env_rngs"].pop()
+        torch.save(state, ckpt)
     elif damage == "before the bounded step":  # its generation state had BRP's divergences alone
         state = torch.load(ckpt, weights_only=False)
         state["generation"]["brp_divergences"] = [s.get("brp_divergence") for s in state["generation"].pop("brp_stats")]
@@ -1813,25 +1814,20 @@ def test_bad_checkpoint_is_one_line_and_exit_2(checkpointed_runs, damage, messag
         state = torch.load(ckpt, weights_only=False)
         del state["meta"]["format"]
         torch.save(state, ckpt)
-    with pytest.raises(SystemExit) as exit_info:
-        bel.main(["--resume", run_dir])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert exit_info.value.code == 2 and len(err) == 1 and message in err[0]
+    code, err = exit_lines(bel.main, ["--resume", run_dir], capsys)
+    assert code == 2 and len(err) == 1 and message in err[0]
 
 
 def test_resume_refuses_other_settings(checkpointed_runs, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        bel.main(["--resume", checkpointed_runs[0], "--alpha", "0"])
-    assert exit_info.value.code == 2 and "--alpha" in capsys.readouterr().err
+    code, err = exit_lines(bel.main, ["--resume", checkpointed_runs[0], "--alpha", "0"], capsys)
+    assert code == 2 and len(err) == 1 and "--alpha" in err[0]
 
 
 def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
     """An exploding learning rate makes a loss infinite or NaN: the run stops naming generation and
     offspring, exit code 1, and the checkpoint written at the first evaluation is intact."""
-    with pytest.raises(SystemExit) as exit_info:
-        bel.main(TINY + ["--lr", "1e30", "--out", str(tmp_path)])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert exit_info.value.code == 1 and len(err) == 1
+    code, err = exit_lines(bel.main, TINY + ["--lr", "1e30", "--out", str(tmp_path)], capsys)
+    assert code == 1 and len(err) == 1
     assert re.search(r"generation 0, offspring \d: .*not finite", err[0])
     run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
     ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
@@ -1855,10 +1851,8 @@ def test_brp_that_cannot_go_on_is_one_line_and_exit_1(cause, tmp_path, capsys, m
             return center
 
         monkeypatch.setattr(bel, "recombine", nan_center)
-    with pytest.raises(SystemExit) as exit_info:
-        bel.main(TINY + extra + ["--out", str(tmp_path)])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert exit_info.value.code == 1 and len(err) == 1, err
+    code, err = exit_lines(bel.main, TINY + extra + ["--out", str(tmp_path)], capsys)
+    assert code == 1 and len(err) == 1, err
     expected = "could not reach divergence" if cause == "unreachable target" else "needs a finite center"
     assert err[0].startswith("bel.py: error: generation 0: BRP") and expected in err[0], err[0]
     run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
@@ -2092,6 +2086,18 @@ def test_td3_baseline_end_to_end(td3_run):
     assert int(rows[-1]["updates"]) == 1000
     actor, cfg = load_center(run_dir)
     assert cfg["lr"] == 3e-4 and cfg["policy_delay"] == 2 and cfg["algo"] == "td3"
+
+
+def test_td3_baseline_incomplete_checkpoint_is_one_line_and_exit_2(td3_run, tmp_path, capsys):
+    import shutil
+    run_dir = str(tmp_path / "run")
+    shutil.copytree(td3_run, run_dir)
+    ckpt = os.path.join(run_dir, "checkpoint.pt")
+    state = torch.load(ckpt, weights_only=False)
+    del state["learner"]["critic"]
+    torch.save(state, ckpt)
+    code, err = exit_lines(td3_baseline.main, ["--resume", run_dir], capsys)
+    assert code == 2 and len(err) == 1 and "is incomplete (KeyError 'critic')" in err[0]
 
 
 def test_ensemble_end_to_end(ensemble_run):
@@ -2444,10 +2450,8 @@ def test_bad_grid_is_one_line_and_exit_2_before_any_job(change, message, tmp_pat
             argv[argv.index(flag) + 1] = value
         else:
             argv += [flag, value]
-    with pytest.raises(SystemExit) as exit_info:
-        sweep.main(argv)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert exit_info.value.code == 2 and len(err) == 1 and message in err[0] and err[0].startswith("sweep.py: error:"), err
+    code, err = exit_lines(sweep.main, argv, capsys)
+    assert code == 2 and len(err) == 1 and message in err[0] and err[0].startswith("sweep.py: error:"), err
     assert not os.path.exists(tmp_path / "sweep")
 
 
@@ -2578,10 +2582,8 @@ def test_resume_keeps_the_runs_matmul(checkpointed_runs, bf16_run, tmp_path, cap
     cfg = json.load(open(os.path.join(checkpointed_runs[0], "config.json")))
     json.dump({k: v for k, v in cfg.items() if k != "matmul"}, open(old / "config.json", "w"))
     assert bel.parse_args(["--resume", str(old)]).matmul == "fp32"
-    with pytest.raises(SystemExit) as exit_info:
-        bel.main(["--resume", checkpointed_runs[0], "--matmul", "bf16"])
-    err = capsys.readouterr().err.strip().splitlines()
-    assert exit_info.value.code == 2 and len(err) == 1 and "made with --matmul fp32" in err[0]
+    code, err = exit_lines(bel.main, ["--resume", checkpointed_runs[0], "--matmul", "bf16"], capsys)
+    assert code == 2 and len(err) == 1 and "made with --matmul fp32" in err[0]
     import sweep
     options = sweep.parse_args(["--envs", "HalfCheetah-v4", "--seeds", "0", "--algos", "bel,td3", "--out",
                                 str(tmp_path / "s"), "--matmul", "bf16"]).options
