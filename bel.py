@@ -4,7 +4,7 @@ Section 4.1 and Figure 1, with the loop structure of the authors' code (`train` 
 
     warm-up   uniformly random actions into one replay buffer shared by all offspring
     repeat
-      train     every offspring's TD3 learner (persistent twin critics), eq. 8 once a center exists;
+      train     every offspring's TD3 learner (persistent twin critics), eq. 8 from the first tell on;
                 the lambda learners are one batched program (td3.TD3 with n = lambda)
       roll out  one noisy episode per offspring into the buffer; its return is its fitness
       tell      once enough gradient steps are done: recombine by fitness rank -> new center
@@ -52,7 +52,8 @@ def build_parser():
     p.add_argument("--ensemble", action="store_true",
                    help="TD3-Ensemble baseline: the same learners and buffer, no BRP, BTT or recombination")
     p.add_argument("--warmup-steps", type=int, default=10_000, help="uniformly random steps before training")
-    p.add_argument("--eval-every", type=int, default=10_000, help="evaluate the center every this many env steps")
+    p.add_argument("--eval-every", type=int, default=10_000,
+                   help="evaluate the center at the first iteration's end past each multiple of this many env steps")
     p.add_argument("--eval-episodes", type=int, default=10, help="noise-free episodes per evaluation")
     p.add_argument("--batch-size", type=int, default=256, help="minibatch of each learner per update")
     p.add_argument("--hidden", type=positive_ints, default="256,256", help="actor and critic layer sizes")
@@ -281,7 +282,7 @@ def train(args):
             pop.warm_up()  # uniformly random actions into the shared buffer
         while run.env_steps < args.total_steps and not run.stopping:
             # Train: every learner takes one gradient step per env step of the whole population (the
-            # authors' count), its actor loss eq. 8 toward its own BTT target once a center exists.
+            # authors' count), its actor loss eq. 8 toward its own BTT target from the first tell on.
             n_updates = round(np.mean(pop.lengths) * n)
             btt = None if pop.btt_targets[0] is None else btt_loss(
                 copy.deepcopy(pop.center).to(args.device), pop.btt_targets, args.sigma, args.alpha)

@@ -217,12 +217,22 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.until is not None and args.until <= 0:
         p.error(f"--until must be a positive number of env steps, got {args.until}")
-    runs = [load_run(path, args.until) for path in args.runs]
+    runs = []
+    for run in (load_run(path, args.until) for path in args.runs):
+        if len(run["returns"]):
+            runs.append(run)
+        else:  # a run still before its first evaluation
+            print(f"plot.py: {run['path']} has no evaluation yet; left out", file=sys.stderr)
+    if not runs:
+        p.error("none of the runs has an evaluation yet")
     groups = group_runs(runs)
-    os.makedirs(args.out, exist_ok=True)
     text = table(groups)
-    with open(os.path.join(args.out, "results.md"), "w") as f:
-        f.write(text + "\n")
+    try:
+        os.makedirs(args.out, exist_ok=True)
+        with open(os.path.join(args.out, "results.md"), "w") as f:
+            f.write(text + "\n")
+    except OSError as e:
+        raise SystemExit(f"plot.py: error: cannot write {args.out}/results.md ({e.strerror}); give another --out")
     print(text)
     try:
         import matplotlib

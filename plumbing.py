@@ -4,13 +4,14 @@ errors     UsageError (one line, exit 2), RunError (one line, exit 1), `cli` tha
 arguments  positive_ints, check_args: every range check of both scripts in one place
 process    set_threads (subnormals flushed), quiet_known_warnings, stream_seeds
 envs       make_env (one line for an env we cannot use), random_action, noisy_action, rollout, evaluate
-files      Run: the run folder, config.json, eval.csv, population.csv, center.pt, checkpoint.pt
+files      Run: the run folder (one process at a time), config.json, eval.csv, population.csv, center.pt, checkpoint.pt
            (atomic, refused with one line when it does not fit), resume, a full disk as one line
 console    progress lines with an ETA from the recent rate, Ctrl-C as a safe stop
 """
 import argparse
 import collections
 import csv
+import fcntl
 import json
 import os
 import platform
@@ -85,13 +86,14 @@ def add_noise_args(p, units):
     p.add_argument("--noise-clip", type=float, default=0.5, help=f"its clip, {units}")
 
 
-# With --resume the run's own config.json decides everything but how fast it runs.
+# With --resume the run's own config.json decides every setting. --threads may be given, for speed:
+# a thread count other than the run's own may change the last bits of its sums (README, Reproducibility).
 RESUME_OPTIONS = {"--resume", "--threads"}
 
 
 def resume_args(build_parser, argv):
     """Parses argv; with --resume RUN_DIR the settings are RUN_DIR/config.json's, and only
-    --threads may be given besides."""
+    --threads may be given besides (without it, the thread count the run used: the same run)."""
     args = build_parser().parse_args(argv)
     if not args.resume:
         return args
@@ -102,7 +104,7 @@ def resume_args(build_parser, argv):
                          "drop --matmul (a run in the other precision is a new run)")
     if given - RESUME_OPTIONS:
         raise UsageError(f"--resume takes its settings from RUN_DIR/config.json; drop {', '.join(sorted(given - RESUME_OPTIONS))}")
-    keep = {"resume": args.resume, **({"threads": args.threads} if "--threads" in given else {})}
+    keep = {"resume": args.resume, "threads": args.threads if "--threads" in given else cfg.get("threads_used")}
     args = build_parser().parse_args([])
     vars(args).update({k: v for k, v in cfg.items() if k in vars(args)}, **keep)
     args.hidden = tuple(args.hidden)
@@ -343,6 +345,20 @@ def claim_run_dir(path):
     return path
 
 
+def lock_run_dir(path):
+    """An exclusive lock on the run folder for this process's life (the OS drops it at exit, kill -9
+    too): a second run, resume or sweep job on the same folder stops with one line instead of
+    writing into it. Returns the descriptor that holds the lock."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        raise UsageError(f"{path} is in use by another process (a run or resume of it is going on); "
+                         "wait for it to end, or give another folder") from None
+    return fd
+
+
 def write_error(path, e):
     """A failed write (a full disk, say) as one line: the file, the cause, the free space there."""
     try:
@@ -463,14 +479,25 @@ class Run:
         self.update_time = self.wall_time = 0.0
         self.last_eval, self.next_eval = float("nan"), args.eval_every
         self.state, self.checkpointed = None, None  # checkpointed: env steps of the last checkpoint written
+        # first, so that an --out that cannot be written stops the run before anything runs
+        self.dir = args.resume or (claim_run_dir(args.run_dir) if args.run_dir else
+                                   make_run_dir(args.out, args.env, algo, args.seed))
+        self.lock = lock_run_dir(self.dir)
+        try:
+            self.open_files(env, config, population)
+        except BaseException:
+            self.release()
+            raise
+
+    def open_files(self, env, config, population):
+        """A new run's config.json, or the checkpoint and counters of the run resumed; the logs."""
+        args = self.args
         if args.resume:
-            self.dir = args.resume
             self.state = self.load_checkpoint()
             for k, v in self.state.pop("counters").items():
                 setattr(self, k, v)
             self.note_resume()
-        else:  # first, so that an --out that cannot be written stops the run before anything runs
-            self.dir = claim_run_dir(args.run_dir) if args.run_dir else make_run_dir(args.out, args.env, algo, args.seed)
+        else:
             self.write_config(env, config)
         steps, gen = self.env_steps, self.generation
         self.eval_log = CsvLog(os.path.join(self.dir, "eval.csv"), EVAL_HEADER,
@@ -484,6 +511,13 @@ class Run:
                   "learner's matmuls round to bf16 as elsewhere but run no faster here, maybe slower", file=sys.stderr, flush=True)
         self.start = time.time() - self.wall_time
         self.rate, self.last_line = RecentRate(steps), time.monotonic()
+
+    def release(self):
+        """Frees the run folder for another process now, not at this one's exit: for a caller that
+        goes on in this process (a test) after the run ends or fails."""
+        if self.lock is not None:
+            os.close(self.lock)
+            self.lock = None
 
     def write_config(self, env, extra):
         space = env.action_space
@@ -551,6 +585,7 @@ class Run:
             load(self.state, *args)
         except (KeyError, IndexError, RuntimeError, TypeError, ValueError) as e:
             detail = (str(e).splitlines() or [""])[0][:200]
+            self.release()
             raise UsageError(f"the checkpoint {self.dir}/checkpoint.pt is incomplete ({type(e).__name__} {detail}); "
                              "the run cannot be resumed") from None
 
@@ -608,8 +643,10 @@ class Run:
                 print("\nCtrl-C: stopping after this iteration with a checkpoint (Ctrl-C again quits at once)",
                       flush=True)
 
-            def __exit__(self, *exc):
+            def __exit__(self, kind, *exc):
                 signal.signal(signal.SIGINT, self.previous)
+                if kind is not None:  # the run failed or was quit: close() will not be called
+                    run.release()
 
         return CtrlC()
 
@@ -622,3 +659,4 @@ class Run:
                   f"    python {self.script} --resume {self.dir}", flush=True)
         else:
             print(f"done in {format_time(time.time() - self.start)}: {self.dir}", flush=True)
+        self.release()

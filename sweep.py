@@ -5,14 +5,17 @@
 
 Algos: bel, td3-ensemble (bel.py --ensemble), td3 (td3_baseline.py), and Figure 3's ablations
 bel-no-brp (--brp-max-delta 0), bel-no-btt (--alpha 0), bel-distill (--recombine distill).
-Run options (--total-steps, --hidden, ...) go to every run whose script takes them.
+Run options (--total-steps, --hidden, ...) go to every run whose script takes them; an ablation's
+own flag wins over the same run option (bel-no-btt keeps --alpha 0 beside --alpha 0.5 for bel).
 
 Each job's folder is OUT/<env>__<algo>__seed<seed> (no timestamp). Calling the same command again
 skips the finished runs, resumes the others from their checkpoints and starts afresh those killed
 before their first checkpoint; a SLURM job that is
 preempted or reaches its time limit requeues itself and resumes (submitit's checkpointing). With
-the local executor the sweep waits for its jobs, then runs plot.py: OUT/results.md and the PNGs.
-With SLURM it submits and returns; call it again once the jobs are done for the table.
+the local executor the sweep waits for its jobs, then runs plot.py: OUT/results.md and the PNGs,
+and exits 1 if a job failed. With SLURM it submits and returns; call it again once the jobs are
+done for the table. A run folder is used by one process at a time: a second sweep over the same
+folders stops each job it starts with one line.
 """
 import importlib
 import os
@@ -20,7 +23,7 @@ import shutil
 import sys
 import time
 
-from plumbing import UsageError, cli, make_env, parser, quiet_known_warnings
+from plumbing import RunError, UsageError, cli, lock_run_dir, make_env, parser, quiet_known_warnings
 
 ALGOS = {"bel": ("bel", []), "td3-ensemble": ("bel", ["--ensemble"]), "td3": ("td3_baseline", []),
          "bel-no-brp": ("bel", ["--brp-max-delta", "0"]), "bel-no-btt": ("bel", ["--alpha", "0"]),
@@ -73,11 +76,8 @@ def split_options(tokens):
 
 
 def takes(script, group):
-    """Whether `script`'s parser accepts this option group (and its value)."""
-    try:
-        _, unknown = importlib.import_module(script).build_parser().parse_known_args(group)
-    except UsageError:
-        return False
+    """Whether `script`'s parser has this option; a value it refuses is that parser's one-line error."""
+    _, unknown = importlib.import_module(script).build_parser().parse_known_args(group)
     return not unknown
 
 
@@ -104,6 +104,12 @@ def parse_args(argv=None):
             raise UsageError(f"no script of this grid takes {' '.join(group)} ({', '.join(s + '.py' for s in scripts)})")
         for s in takers:
             args.options[s] += group
+    if args.cluster == "local":  # each run's own checks (ranges, --device) before any job starts; with
+        for job in jobs(args):   # SLURM each job makes them where it runs (a login node may lack a GPU)
+            try:
+                importlib.import_module(job.script).parse_args(job.argv + ["--run-dir", job.run_dir])
+            except UsageError as e:
+                raise UsageError(f"{os.path.basename(job.run_dir)}: {e}") from None
     return args
 
 
@@ -123,6 +129,7 @@ class Job:
             module.main(["--resume", self.run_dir])
         elif state == "new":
             if os.path.exists(self.run_dir):  # killed before its first checkpoint: nothing in it to keep
+                os.close(lock_run_dir(self.run_dir))  # unless a live run is writing it
                 print(f"{self.run_dir} has no checkpoint: starting it afresh", flush=True)
                 shutil.rmtree(self.run_dir)
             module.main(self.argv + ["--run-dir", self.run_dir])
@@ -155,7 +162,7 @@ def jobs(args):
             script, extra = ALGOS[algo]
             for seed in args.seeds:
                 run_dir = os.path.join(args.out, f"{env}__{algo}__seed{seed}")
-                yield Job(script, ["--env", env, "--seed", str(seed), *extra, *args.options[script]], run_dir)
+                yield Job(script, ["--env", env, "--seed", str(seed), *args.options[script], *extra], run_dir)
 
 
 def executor(args):
@@ -188,7 +195,7 @@ def sweep(args):
             print(f"  {os.path.basename(job.run_dir)}: SLURM job {s.job_id}", flush=True)
         print("submitted; run the same command again once they are done for the table", flush=True)
         return
-    running = []
+    running, failed = [], []
     while todo or running:
         while todo and len(running) < args.parallel:
             job = todo.pop(0)
@@ -200,9 +207,12 @@ def sweep(args):
                 s.result()
                 print(f"  {os.path.basename(job.run_dir)}: {status(job.run_dir)}", flush=True)
             except Exception as e:  # the job's own one-line error is in its log
-                print(f"  {os.path.basename(job.run_dir)}: failed ({str(e).strip().splitlines()[-1]}); "
-                      f"log in {s.paths.stderr}", flush=True)
+                failed.append(os.path.basename(job.run_dir))
+                print(f"  {failed[-1]}: failed ({str(e).strip().splitlines()[-1]}); log in {s.paths.stderr}", flush=True)
     plot(args)
+    if failed:
+        raise RunError(f"{len(failed)} of {total} runs failed ({', '.join(failed)}): each one's error is above and "
+                       "in its log; fix it and run the same command again")
 
 
 def plot(args):
@@ -213,9 +223,9 @@ def plot(args):
         return
     try:
         plot_py.main([*runs, "--out", args.out])
-    except SystemExit as e:  # plot.py says why (no matplotlib); results.md is written
-        if e.code:
-            print(f"sweep.py: plot.py exited {e.code}; {args.out}/results.md is written", flush=True)
+    except SystemExit as e:  # without matplotlib plot.py has said so, and results.md is written
+        if isinstance(e.code, str):  # a run folder it cannot read: no table
+            raise RunError(f"the runs ran, but plot.py could not tabulate them: {e.code.removeprefix('plot.py: error: ')}") from None
 
 
 def main(argv=None):

@@ -61,9 +61,10 @@ def train(args):
     max_action = (space.high - space.low) / 2  # Fujimoto's max_action, per dimension
     noise = {"exploration": args.expl_noise * max_action, "policy": args.policy_noise * max_action,
              "clip": args.noise_clip * max_action}
-    run = Run(args, "td3", env, "td3_baseline.py", threads_used=args.threads or torch.get_num_threads(),
+    threads = args.threads or torch.get_num_threads()
+    set_threads(threads)  # before Run, whose bf16 probe is the first matmul
+    run = Run(args, "td3", env, "td3_baseline.py", threads_used=threads,
               noise_in_action_units={k: v.tolist() for k, v in noise.items()})
-    set_threads(args.threads or torch.get_num_threads())
     init_seed, train_seed, env_seed, eval_seed = stream_seeds(args.seed, 0)[:4]
     torch.manual_seed(init_seed)
     gen = torch.Generator().manual_seed(train_seed)  # random start actions and exploration

@@ -1823,6 +1823,44 @@ def test_resume_refuses_other_settings(checkpointed_runs, capsys):
     assert code == 2 and len(err) == 1 and "--alpha" in err[0]
 
 
+def test_resume_without_threads_keeps_the_runs_thread_count(checkpointed_runs, tmp_path):
+    """A run started without --threads used all cores: its resume uses the count config.json
+    recorded (threads_used), not the resuming machine's, unless --threads is given."""
+    run_dir = str(tmp_path / "run")
+    shutil.copytree(checkpointed_runs[0], run_dir)
+    cfg = json.load(open(os.path.join(run_dir, "config.json")))
+    cfg["threads"], cfg["threads_used"] = None, 7
+    json.dump(cfg, open(os.path.join(run_dir, "config.json"), "w"))
+    assert bel.parse_args(["--resume", run_dir]).threads == 7
+    assert bel.parse_args(["--resume", run_dir, "--threads", "3"]).threads == 3
+
+
+def test_a_run_folder_in_use_is_refused_with_one_line(checkpointed_runs, tmp_path, capsys):
+    """While a process holds the run folder (flock, as a live run does), a resume of it and a sweep
+    job that would start it afresh stop with one line; the folder is left as it was."""
+    import fcntl
+    import sweep
+    run_dir = str(tmp_path / "run")
+    shutil.copytree(checkpointed_runs[0], run_dir)
+    holder = os.open(run_dir, os.O_RDONLY)
+    fcntl.flock(holder, fcntl.LOCK_EX)
+    try:
+        code, err = exit_lines(bel.main, ["--resume", run_dir], capsys)
+        assert code == 2 and len(err) == 1 and "in use by another process" in err[0], err
+        os.remove(os.path.join(run_dir, "checkpoint.pt"))  # as if killed before its first checkpoint
+        with open(os.path.join(run_dir, "eval.csv")) as f:
+            header = f.readline()
+        with open(os.path.join(run_dir, "eval.csv"), "w") as f:
+            f.write(header)
+        assert sweep.status(run_dir) == "new"
+        before = sorted(os.listdir(run_dir))
+        with pytest.raises(plumbing.UsageError, match="in use by another process"):
+            sweep.Job("bel", TINY, run_dir)()
+        assert sorted(os.listdir(run_dir)) == before
+    finally:
+        os.close(holder)
+
+
 def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
     """An exploding learning rate makes a loss infinite or NaN: the run stops naming generation and
     offspring, exit code 1, and the checkpoint written at the first evaluation is intact."""
@@ -2209,6 +2247,27 @@ def test_plot_until_reads_a_run_as_it_stood_then(first_run, tmp_path):
         assert e.value.code == 2
 
 
+def test_plot_leaves_out_a_run_before_its_first_evaluation(first_run, tmp_path, capsys):
+    """A run folder whose eval.csv has its header alone: left out with a note, the table made of the
+    others; with no other run, one line and exit 2. An --out it cannot write: one line."""
+    import plot
+    young = tmp_path / "young"
+    shutil.copytree(first_run, young)
+    with open(young / "eval.csv") as f:
+        header = f.readline()
+    (young / "eval.csv").write_text(header)
+    plot.main([str(young), first_run, "--out", str(tmp_path / "out")])
+    out = capsys.readouterr()
+    assert f"{young} has no evaluation yet; left out" in out.err
+    rows = [r for r in out.out.splitlines() if r.startswith("| HalfCheetah-v4")]
+    assert len(rows) == 1 and f"{float(read_eval(first_run)[-1]['return_mean']):.1f} ± 0.0" in rows[0]
+    code, err = exit_lines(plot.main, [str(young), "--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and err[-1].endswith("none of the runs has an evaluation yet")
+    (tmp_path / "file").write_text("")
+    code, err = exit_lines(plot.main, [first_run, "--out", str(tmp_path / "file" / "sub")], capsys)
+    assert code == "plot.py: error: cannot write " + str(tmp_path / "file" / "sub") + "/results.md (Not a directory); give another --out"
+
+
 def test_plot_keeps_bf16_runs_apart_from_fp32_ones(bf16_run, first_run):
     """plot.py's table gives a --matmul bf16 run its own row beside the fp32 run of the same algorithm
     and seed, each with its own final return from its own eval.csv."""
@@ -2441,6 +2500,8 @@ def test_sweep_starts_afresh_a_job_killed_before_its_first_checkpoint(tmp_path):
     (["--seeds", "5-3"], "empty range"),
     (["--nope", "1"], "no script of this grid takes --nope 1"),
     (["--seed", "3"], "--seed is set by the grid"),
+    (["--total-steps", "-5"], "HalfCheetah-v4__bel__seed0: --total-steps must be at least 1, got -5"),
+    (["--hidden", "abc"], "argument --hidden"),
 ])
 def test_bad_grid_is_one_line_and_exit_2_before_any_job(change, message, tmp_path, capsys):
     import sweep
@@ -2453,6 +2514,28 @@ def test_bad_grid_is_one_line_and_exit_2_before_any_job(change, message, tmp_pat
     code, err = exit_lines(sweep.main, argv, capsys)
     assert code == 2 and len(err) == 1 and message in err[0] and err[0].startswith("sweep.py: error:"), err
     assert not os.path.exists(tmp_path / "sweep")
+
+
+def test_an_ablations_own_flag_wins_over_a_run_option():
+    """--alpha 0.5 beside bel and bel-no-btt: bel runs with alpha 0.5, bel-no-btt keeps its alpha 0
+    (Figure 3b's no-BTT arm), each in its folder."""
+    import sweep
+    args = sweep.parse_args(["--envs", "HalfCheetah-v4", "--seeds", "0", "--algos", "bel,bel-no-btt,bel-no-brp",
+                             "--out", "unused", "--alpha", "0.5", "--brp-max-delta", "0.2"])
+    ran = {os.path.basename(j.run_dir): bel.parse_args(j.argv) for j in sweep.jobs(args)}
+    assert {name: (a.alpha, a.brp_max_delta) for name, a in ran.items()} == {
+        "HalfCheetah-v4__bel__seed0": (0.5, 0.2), "HalfCheetah-v4__bel-no-btt__seed0": (0.0, 0.2),
+        "HalfCheetah-v4__bel-no-brp__seed0": (0.5, 0.0)}
+
+
+def test_sweep_with_a_failed_job_exits_1_naming_it(tmp_path):
+    """A job that stops at a NaN (--lr 1e30): the sweep names it and exits 1."""
+    out = tmp_path / "sweep"
+    proc = subprocess.run(sweep_cmd(out, "--lr", "1e30", algos="bel", seeds="0"), cwd=HERE, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 1, proc.stdout + proc.stderr[-2000:]
+    assert "HalfCheetah-v4__bel__seed0: failed" in proc.stdout
+    assert "1 of 1 runs failed (HalfCheetah-v4__bel__seed0)" in proc.stderr.strip().splitlines()[-1]
 
 
 def test_sweep_submits_to_slurm_with_its_flags(tmp_path):
