@@ -4,7 +4,8 @@ weight against env steps (what BRP's step does to it).
 
     python plot.py runs/* [--out results] [--until ENV_STEPS] [--weights-also OLDER_RUNS...]
 
-Runs are grouped by env and algorithm (config.json); curves are mean +- std over seeds. The
+Runs are grouped by env and algorithm (config.json), and the seeds of a group must share their
+settings (hidden sizes, lambda, lr, ...); curves are mean +- std over seeds. The
 markdown table needs nothing beyond numpy; the PNGs need matplotlib (pip install matplotlib).
 """
 import argparse
@@ -80,7 +81,7 @@ def load_run(path, until=None):
         population = [r for r in population if int(r["generation"]) < last]
         generations = [g for g in generations if int(g["generation"]) <= last]
     steps = np.array([int(r["steps"]) // every * every for r in rows])
-    return {"path": path, "env": cfg["env"], "algo": label(cfg), "seed": cfg["seed"], "code": code(cfg),
+    return {"path": path, "env": cfg["env"], "algo": label(cfg), "seed": cfg["seed"], "code": code(cfg), "config": cfg,
             "steps": steps, "returns": np.array([float(r["return_mean"]) for r in rows]),
             "wall_time": float(rows[-1]["wall_time"]) if rows else float("nan"),
             "population": population, "generations": generations, "center": None if cut else center_max_w(path)}
@@ -102,10 +103,24 @@ def center_max_w(path):
         raise SystemExit(f"plot.py: error: {center} cannot be read ({type(e).__name__}); copy it again from its run")
 
 
+# The settings that make an experiment, beyond those its label names: the seeds of one table row must share them.
+SETTINGS = ("hidden", "batch_size", "lr", "n_offspring", "eval_every", "eval_episodes", "max_episode_steps",
+            "warmup_steps", "start_steps", "policy_delay", "buffer_size", "brp_states", "brp_max_delta",
+            "btt_max_delta", "alpha", "sigma", "gamma", "tau", "expl_noise", "policy_noise", "noise_clip")
+
+
 def group_runs(runs):
+    """Runs by env and label (seeds of one experiment); runs of one label whose settings differ are
+    refused rather than averaged. --total-steps may differ: --until reads runs at one budget."""
     groups = defaultdict(list)
     for run in runs:
         groups[(run["env"], run["algo"])].append(run)
+    for (env, algo), group in groups.items():
+        for key in SETTINGS:
+            values = {json.dumps(r["config"][key]) for r in group if key in r["config"]}
+            if len(values) > 1:
+                raise SystemExit(f"plot.py: error: the {algo} runs on {env} differ in {key} ({', '.join(sorted(values))}); "
+                                 "give plot.py one setting at a time")
     return dict(sorted(groups.items()))
 
 
@@ -153,22 +168,29 @@ def plot_curves(plt, groups, path):
 
 
 def plot_diversity(plt, runs, path):
-    """Achieved against target divergence, per offspring and generation: BRP after perturbation,
-    BTT after training. Points on the diagonal mean the population is spread as targeted."""
-    rows = [row for run in runs for row in run["population"] if row["btt_target"] not in ("", "nan")]
+    """Achieved against target divergence, per offspring and generation, one colour per env and
+    algorithm (alpha = 1 against alpha = 0 is App. Fig. 1(b)): BRP after perturbation, BTT after
+    training. Points on the diagonal mean the population is spread as targeted."""
+    rows = defaultdict(list)
+    for run in runs:
+        rows[f"{run['env']}: {run['algo']}"] += [r for r in run["population"] if r["btt_target"] not in ("", "nan")]
+    rows = {name: group for name, group in sorted(rows.items()) if group}
     if not rows:
         return False
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8))
+    legend_rows = (len(rows) + 2) // 2  # the groups and the diagonal, two to a row, below the panels
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8 + 0.25 * legend_rows))
     for ax, (target, achieved, title) in zip(axes, [("brp_target", "brp_divergence", "BRP (eq. 6, Algorithm 1)"),
                                                     ("btt_target", "trained_divergence", "BTT (eq. 8) after training")]):
-        x = np.array([float(r[target]) for r in rows])
-        y = np.array([float(r[achieved]) for r in rows])
-        ax.scatter(x, y, s=8, alpha=0.5)
-        top = max(x.max(), y.max(), 1e-3)
+        top = 1e-3
+        for name, group in rows.items():
+            x = np.array([float(r[target]) for r in group])
+            y = np.array([float(r[achieved]) for r in group])
+            ax.scatter(x, y, s=8, alpha=0.5, label=name)
+            top = max(top, x.max(), y.max())
         ax.plot([0, top], [0, top], "k--", lw=1, label="achieved = target")
         ax.set(title=title, xlabel="target divergence", ylabel="achieved divergence (eq. 7)")
-        ax.legend()
-    fig.tight_layout()
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=2, fontsize=8)
+    fig.tight_layout(rect=(0, 0.25 * legend_rows / fig.get_figheight() + 0.02, 1, 1))
     fig.savefig(path, dpi=120)
     return True
 

@@ -2268,6 +2268,14 @@ def test_plot_leaves_out_a_run_before_its_first_evaluation(first_run, tmp_path, 
     assert code == "plot.py: error: cannot write " + str(tmp_path / "file" / "sub") + "/results.md (Not a directory); give another --out"
 
 
+def test_plot_refuses_to_average_runs_of_other_settings(checkpointed_runs, capsys):
+    """Two bel runs on one env, 16-16 and 8-8: not one row of two seeds but one line naming the setting."""
+    import plot
+    code, err = exit_lines(plot.main, [*checkpointed_runs, "--out", "unused"], capsys)
+    assert code == "plot.py: error: the bel runs on HalfCheetah-v4 differ in hidden ([16, 16], [8, 8]); give plot.py one setting at a time"
+    assert not os.path.exists("unused")
+
+
 def test_plot_keeps_bf16_runs_apart_from_fp32_ones(bf16_run, first_run):
     """plot.py's table gives a --matmul bf16 run its own row beside the fp32 run of the same algorithm
     and seed, each with its own final return from its own eval.csv."""
