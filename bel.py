@@ -38,7 +38,8 @@ def build_parser():
     p = parser("bel.py", __doc__.split("\n")[0])
     p.add_argument("--env", default="HalfCheetah-v4", help="gymnasium env id with a bounded Box action space")
     p.add_argument("--seed", type=int, default=0, help="every random stream (torch generators, env resets) derives from it")
-    p.add_argument("--total-steps", type=int, default=1_000_000, help="env steps of all offspring, warm-up included")
+    p.add_argument("--total-steps", type=int, default=1_000_000,
+                   help="env steps of all offspring, warm-up included; the last iteration ends past it by up to lambda episodes")
     p.add_argument("--n-offspring", type=int, default=5, help="population size lambda")
     p.add_argument("--brp-max-delta", type=float, default=0.1, help="Delta_max of BRP targets; 0: no BRP")
     p.add_argument("--brp-step", choices=STEPS, default="authors",
@@ -53,7 +54,8 @@ def build_parser():
                    help="TD3-Ensemble baseline: the same learners and buffer, no BRP, BTT or recombination")
     p.add_argument("--warmup-steps", type=int, default=10_000, help="uniformly random steps before training")
     p.add_argument("--eval-every", type=int, default=10_000,
-                   help="evaluate the center at the first iteration's end past each multiple of this many env steps")
+                   help="evaluate the center after the warm-up, at the first iteration's end past each multiple of "
+                        "this many env steps, and at the end")
     p.add_argument("--eval-episodes", type=int, default=10, help="noise-free episodes per evaluation")
     p.add_argument("--batch-size", type=int, default=256, help="minibatch of each learner per update")
     p.add_argument("--hidden", type=positive_ints, default="256,256", help="actor and critic layer sizes")

@@ -104,7 +104,7 @@ def resume_args(build_parser, argv):
                          "drop --matmul (a run in the other precision is a new run)")
     if given - RESUME_OPTIONS:
         raise UsageError(f"--resume takes its settings from RUN_DIR/config.json; drop {', '.join(sorted(given - RESUME_OPTIONS))}")
-    keep = {"resume": args.resume, "threads": args.threads if "--threads" in given else cfg.get("threads_used")}
+    keep = {"resume": args.resume, "threads": args.threads if "--threads" in given else cfg.get("threads_used", cfg.get("threads"))}
     args = build_parser().parse_args([])
     vars(args).update({k: v for k, v in cfg.items() if k in vars(args)}, **keep)
     args.hidden = tuple(args.hidden)
@@ -346,9 +346,10 @@ def claim_run_dir(path):
 
 
 def lock_run_dir(path):
-    """An exclusive lock on the run folder for this process's life (the OS drops it at exit, kill -9
-    too): a second run, resume or sweep job on the same folder stops with one line instead of
-    writing into it. Returns the descriptor that holds the lock."""
+    """An exclusive lock on the run folder until Run.release() or the process's exit (the OS drops it,
+    kill -9 too): a second run, resume or sweep job on the same folder stops with one line instead of
+    writing into it. Returns the descriptor that holds it, or None, with a warning, on a filesystem
+    that has no such locks (some NFS and Lustre mounts)."""
     fd = os.open(path, os.O_RDONLY)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -356,6 +357,11 @@ def lock_run_dir(path):
         os.close(fd)
         raise UsageError(f"{path} is in use by another process (a run or resume of it is going on); "
                          "wait for it to end, or give another folder") from None
+    except OSError as e:
+        os.close(fd)
+        print(f"warning: cannot lock {path} on this filesystem ({e.strerror}); make sure no other process "
+              "runs or resumes it", file=sys.stderr, flush=True)
+        return None
     return fd
 
 
@@ -583,11 +589,17 @@ class Run:
         another shape (a hand-edited file) ends as one line, not a traceback."""
         try:
             load(self.state, *args)
+        except torch.cuda.OutOfMemoryError:  # a RuntimeError, but not the checkpoint's fault
+            self.release()
+            raise
         except (KeyError, IndexError, RuntimeError, TypeError, ValueError) as e:
             detail = (str(e).splitlines() or [""])[0][:200]
             self.release()
             raise UsageError(f"the checkpoint {self.dir}/checkpoint.pt is incomplete ({type(e).__name__} {detail}); "
                              "the run cannot be resumed") from None
+        except BaseException:  # its own one-line errors (a checkpoint from before the bounded step)
+            self.release()
+            raise
 
     # evaluation and the console
 

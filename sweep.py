@@ -104,8 +104,8 @@ def parse_args(argv=None):
             raise UsageError(f"no script of this grid takes {' '.join(group)} ({', '.join(s + '.py' for s in scripts)})")
         for s in takers:
             args.options[s] += group
-    if args.cluster == "local":  # each run's own checks (ranges, --device) before any job starts; with
-        for job in jobs(args):   # SLURM each job makes them where it runs (a login node may lack a GPU)
+    if args.cluster == "local":  # each new run's own checks (ranges, --device) before any job starts; with
+        for job in (j for j in jobs(args) if status(j.run_dir) == "new"):  # SLURM each job makes them where it runs
             try:
                 importlib.import_module(job.script).parse_args(job.argv + ["--run-dir", job.run_dir])
             except UsageError as e:
@@ -209,23 +209,26 @@ def sweep(args):
             except Exception as e:  # the job's own one-line error is in its log
                 failed.append(os.path.basename(job.run_dir))
                 print(f"  {failed[-1]}: failed ({str(e).strip().splitlines()[-1]}); log in {s.paths.stderr}", flush=True)
-    plot(args)
-    if failed:
-        raise RunError(f"{len(failed)} of {total} runs failed ({', '.join(failed)}): each one's error is above and "
-                       "in its log; fix it and run the same command again")
+    plot_error = plot(args)
+    problems = ([f"{len(failed)} of {total} runs failed ({', '.join(failed)}): each one's error is above and in its "
+                 "log; fix it and run the same command again"] if failed else []) + ([plot_error] if plot_error else [])
+    if problems:
+        raise RunError("; ".join(problems))
 
 
 def plot(args):
+    """plot.py over the finished runs; what stopped it, if anything did."""
     import plot as plot_py
     runs = [job.run_dir for job in jobs(args) if status(job.run_dir) == "done"]
     if not runs:
         print("no finished runs to tabulate", flush=True)
-        return
+        return None
     try:
         plot_py.main([*runs, "--out", args.out])
     except SystemExit as e:  # without matplotlib plot.py has said so, and results.md is written
         if isinstance(e.code, str):  # a run folder it cannot read: no table
-            raise RunError(f"the runs ran, but plot.py could not tabulate them: {e.code.removeprefix('plot.py: error: ')}") from None
+            return f"plot.py could not tabulate the finished runs: {e.code.removeprefix('plot.py: error: ')}"
+    return None
 
 
 def main(argv=None):

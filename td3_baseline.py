@@ -62,7 +62,7 @@ def train(args):
     noise = {"exploration": args.expl_noise * max_action, "policy": args.policy_noise * max_action,
              "clip": args.noise_clip * max_action}
     threads = args.threads or torch.get_num_threads()
-    set_threads(threads)  # before Run, whose bf16 probe is the first matmul
+    set_threads(threads)  # before Run, whose bf16 probe (a new run's) is the first matmul
     run = Run(args, "td3", env, "td3_baseline.py", threads_used=threads,
               noise_in_action_units={k: v.tolist() for k, v in noise.items()})
     init_seed, train_seed, env_seed, eval_seed = stream_seeds(args.seed, 0)[:4]

@@ -1861,6 +1861,16 @@ def test_a_run_folder_in_use_is_refused_with_one_line(checkpointed_runs, tmp_pat
         os.close(holder)
 
 
+def test_a_filesystem_without_locks_warns_and_goes_on(tmp_path, capsys, monkeypatch):
+    def no_locks(fd, how):
+        raise OSError(errno.ENOLCK, os.strerror(errno.ENOLCK))
+
+    monkeypatch.setattr(plumbing.fcntl, "flock", no_locks)
+    assert plumbing.lock_run_dir(str(tmp_path)) is None
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"warning: cannot lock {tmp_path} on this filesystem ({os.strerror(errno.ENOLCK)})")
+
+
 def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
     """An exploding learning rate makes a loss infinite or NaN: the run stops naming generation and
     offspring, exit code 1, and the checkpoint written at the first evaluation is intact."""
@@ -2268,12 +2278,12 @@ def test_plot_leaves_out_a_run_before_its_first_evaluation(first_run, tmp_path, 
     assert code == "plot.py: error: cannot write " + str(tmp_path / "file" / "sub") + "/results.md (Not a directory); give another --out"
 
 
-def test_plot_refuses_to_average_runs_of_other_settings(checkpointed_runs, capsys):
+def test_plot_refuses_to_average_runs_of_other_settings(checkpointed_runs, tmp_path, capsys):
     """Two bel runs on one env, 16-16 and 8-8: not one row of two seeds but one line naming the setting."""
     import plot
-    code, err = exit_lines(plot.main, [*checkpointed_runs, "--out", "unused"], capsys)
+    code, err = exit_lines(plot.main, [*checkpointed_runs, "--out", str(tmp_path / "out")], capsys)
     assert code == "plot.py: error: the bel runs on HalfCheetah-v4 differ in hidden ([16, 16], [8, 8]); give plot.py one setting at a time"
-    assert not os.path.exists("unused")
+    assert not os.path.exists(tmp_path / "out")
 
 
 def test_plot_keeps_bf16_runs_apart_from_fp32_ones(bf16_run, first_run):
