@@ -13,9 +13,12 @@ here=$(cd "$(dirname "$0")" && pwd)
 out=${1:?usage: bash campaign.sh CAMPAIGN_FOLDER}
 mkdir -p "$out"
 out=$(cd "$out" && pwd)
-clone() {  # clone COMMIT: CAMPAIGN/code-COMMIT, checked out at COMMIT
+clone() {  # clone COMMIT: CAMPAIGN/code-COMMIT, checked out at COMMIT (made whole, or not at all)
     local dir="$out/code-$1"
-    [ -d "$dir" ] || { git clone -q "$here" "$dir" && git -C "$dir" checkout -q "$1"; }
+    if [ ! -d "$dir" ]; then  # set -e does not reach into $(clone ...): each step says if it failed
+        rm -rf "$dir.part"
+        git clone -q "$here" "$dir.part" && git -C "$dir.part" checkout -q "$1" && mv "$dir.part" "$dir" || return 1
+    fi
     echo "$dir"
 }
 # On a new machine the campaign folder is gone: the finished runs committed in results/ count as done there.
@@ -23,7 +26,9 @@ for name in screens-64-300k control-50k figure3a-bounded figure3bc-bounded bound
         halfcheetah-256-1m-bf16; do
     for run in "$here/results/$name"/*__*; do
         if [ -d "$run" ] && [ ! -e "$out/$name/$(basename "$run")" ]; then
-            mkdir -p "$out/$name" && cp -r "$run" "$out/$name/" && echo "$(date -u '+%F %T') $name/$(basename "$run") from results/"
+            part="$out/$name/.part-$(basename "$run")"  # a copy cut short is never taken for a run
+            mkdir -p "$out/$name" && rm -rf "$part" && cp -r "$run" "$part" && mv "$part" "$out/$name/$(basename "$run")" \
+                && echo "$(date -u '+%F %T') $name/$(basename "$run") from results/"
         fi
     done
 done
