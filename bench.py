@@ -5,6 +5,7 @@
     python bench.py --brp [RUN_DIR ...] [--brp-states 256]   eq. 6's step forms on saved centers, no training
     python bench.py --precision   the population update in fp32 and with --matmul bf16, in turns
     python bench.py --matmul bf16   the table with the learner's matmuls in bf16 (items 3-5)
+    python bench.py --scaling [--matmul bf16]   the population update's thread scaling, side by side runs, GPU
 
 1. one TD3 update, ours (td3.py, one member) against a plain Fujimoto-style reference written
    below, one thread
@@ -17,13 +18,13 @@
 With CUDA: item 3's population row and item 5 on the GPU, and the batch-1 actor forward (roll-outs)
 on the GPU against a CPU copy.
 """
-import argparse
 import contextlib
 import copy
 import csv
 import os
 import platform
 import statistics
+import sys
 import tempfile
 import time
 
@@ -58,9 +59,9 @@ class RefCritic(nn.Module):
         self.l1, self.l2, self.l3 = nn.Linear(state_dim + action_dim, hidden), nn.Linear(hidden, hidden), nn.Linear(hidden, 1)
         self.l4, self.l5, self.l6 = nn.Linear(state_dim + action_dim, hidden), nn.Linear(hidden, hidden), nn.Linear(hidden, 1)
 
-    def forward(self, state, action):
+    def forward(self, state, action):  # one concatenation for both heads, as Fujimoto's
         sa = torch.cat([state, action], 1)
-        return self.Q1(state, action), self.l6(F.relu(self.l5(F.relu(self.l4(sa)))))
+        return self.l3(F.relu(self.l2(F.relu(self.l1(sa))))), self.l6(F.relu(self.l5(F.relu(self.l4(sa)))))
 
     def Q1(self, state, action):
         sa = torch.cat([state, action], 1)
@@ -165,7 +166,7 @@ def bench_throughput(rows, hidden, batch, n_updates, repeats, n=5, matmul="fp32"
     """Learner updates per second of one generation's training: n learners, n_updates each, with
     eq. 8 against a center. Three configurations take turns, generation by generation, so a slow
     spell of the machine hits all alike. Returns {label: (median rate, median ratio to the first
-    row in the same turn)}."""
+    row in the same turn, median ratio to the row before it in the same turn, None for the first)}."""
     cores = os.cpu_count()
     buffer = ReplayBuffer(OBS, ACT, len(rows))
     buffer.extend(rows)
@@ -195,8 +196,12 @@ def bench_throughput(rows, hidden, batch, n_updates, repeats, n=5, matmul="fp32"
     for _ in range(repeats):
         for label, (threads, jobs) in configs.items():
             rates[label].append(generation(threads, jobs, n_updates))
-    base = next(iter(rates.values()))
-    return {c: (statistics.median(r), statistics.median(x / b for x, b in zip(r, base))) for c, r in rates.items()}
+    def ratio(r, base):
+        return statistics.median(x / y for x, y in zip(r, base))
+
+    rows = list(rates.values())
+    return {c: (statistics.median(r), ratio(r, rows[0]), ratio(r, rows[i - 1]) if i else None)
+            for i, (c, r) in enumerate(rates.items())}
 
 
 def bench_cuda(rows, hidden, batch, n_updates, repeats, n=5, matmul="fp32"):
@@ -324,9 +329,9 @@ def top_share(actions_a, actions_b, share=0.01):
 def saved_center(run_dir):
     """A run folder's config and its center.pt as a td3.Actor; one line if either cannot be read."""
     cfg = plumbing.load_config(run_dir)
-    actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
     path = os.path.join(run_dir, "center.pt")
     try:
+        actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
         actor.load_state_dict(torch.load(path, map_location="cpu"))
     except Exception as e:
         raise plumbing.UsageError(f"cannot load {path} ({type(e).__name__}: {e})") from None
@@ -356,7 +361,7 @@ def brp_steps(run_dirs, targets=(0.05, 0.1), draws=5, search=256, heldout=2000):
         raise plumbing.UsageError(f"--brp-states must be at least 1, got {search}")
     plumbing.set_threads(1)
     centers = [(run_dir, *saved_center(run_dir)) for run_dir in run_dirs]  # bad folders fail before any output
-    print(f"\nmachine: {cpu_model()}; {search} search states and {heldout} held-out states of each actor's own "
+    print(f"\nmachine: {plumbing.machine()['cpu']}; {search} search states and {heldout} held-out states of each actor's own "
           f"noisy roll-outs; mean (max) over {draws} draws per row\n")
     print("| actor | step | target | largest step | share on least sensitive 1% | d search | d held-out | "
           "top 1% held-out states |\n|---|---|---|---|---|---|---|---|")
@@ -418,7 +423,7 @@ def scaling(quick, matmul="fp32"):
     plumbing.set_threads(1)
     rows, batch, cores = random_transitions(2000 if quick else 20000), 64 if quick else 256, os.cpu_count()
     sizes = [(64, 64)] if quick else [(256, 256), (64, 64)]
-    print(f"\nmachine: {cpu_model()}, {cores} cores, torch {torch.__version__}; population of 5, batch {batch}, "
+    print(f"\nmachine: {plumbing.machine()['cpu']}, {cores} cores, torch {torch.__version__}; population of 5, batch {batch}, "
           f"eq. 8, --matmul {matmul}; learner updates per second (ratio to 1 thread, measured in turns)\n")
     print("| size | configuration | updates/s | ratio to 1 thread |\n|---|---|---|---|")
     for hidden in sizes:
@@ -454,7 +459,7 @@ def precision(quick, n=5):
     sizes = [(64, 64)] if quick else [(256, 256), (64, 64)]
     effect = "bf16 matrix units" if plumbing.cpu_bf16() else \
         "no bf16 matrix units on this CPU: --matmul bf16 rounds as elsewhere, without their speed"
-    print(f"\nmachine: {cpu_model()}, {cores} cores, torch {torch.__version__}; {effect}; population of {n}, batch "
+    print(f"\nmachine: {plumbing.machine()['cpu']}, {cores} cores, torch {torch.__version__}; {effect}; population of {n}, batch "
           f"{batch}, eq. 8; learner updates per second, median of {1 if quick else 5} turns\n")
     print("| size | threads | fp32 | bf16 | bf16 / fp32 |\n|---|---|---|---|---|")
     for hidden in sizes:
@@ -486,8 +491,13 @@ def bench_run(argv):
     return wall, float(last["update_time"])
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+# What each mode reads besides its own flag (the table: no mode flag); anything else would be ignored.
+MODE_OPTIONS = {"--precision": {"--quick"}, "--scaling": {"--quick", "--matmul"}, "--brp": {"--brp-states"},
+                None: {"--quick", "--matmul"}}
+
+
+def parse_args(argv):
+    p = plumbing.parser("bench.py", __doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="small sizes and few repeats, in seconds")
     p.add_argument("--scaling", action="store_true", help="only the thread scaling of the population update")
     p.add_argument("--brp", nargs="*", metavar="RUN_DIR",
@@ -496,7 +506,21 @@ def main():
     p.add_argument("--precision", action="store_true", help="only the population update in fp32 against --matmul bf16")
     p.add_argument("--matmul", choices=MATMULS, default="fp32",
                    help="the learner's matmuls in items 3-5 and --scaling (item 1 compares fp32 with the fp32 reference)")
-    args = p.parse_args()
+    args = p.parse_args(argv)
+    given = {a.split("=")[0] for a in argv if a.startswith("--")}
+    modes = [m for m in MODE_OPTIONS if m in given]
+    if len(modes) > 1:
+        raise plumbing.UsageError(f"{' and '.join(modes)}: give one mode at a time")
+    mode = modes[0] if modes else None
+    ignored = given - MODE_OPTIONS[mode] - {mode}
+    if ignored:
+        raise plumbing.UsageError(f"{', '.join(sorted(ignored))} does nothing {'with ' + mode if mode else 'for the table'}; "
+                                  "drop it (see python bench.py --help)")
+    return args
+
+
+def main(argv=None):
+    args = plumbing.cli("bench.py", parse_args, sys.argv[1:] if argv is None else argv)
     quick, matmul = args.quick, args.matmul
     plumbing.quiet_known_warnings()
     if args.precision:
@@ -529,7 +553,7 @@ def main():
         return (n_updates_1m / rate + outside_per_step * 1_000_000) / 3600
 
     size = f"{hidden[0]}-{hidden[1]}, batch {batch}"
-    print(f"\nmachine: {platform.processor() or platform.machine()}, {cpu_model()}, {cores} cores, "
+    print(f"\nmachine: {platform.processor() or platform.machine()}, {plumbing.machine()['cpu']}, {cores} cores, "
           f"torch {torch.__version__}; {'--quick' if quick else 'full'} settings: {size}; --matmul {matmul}\n")
     print("| measure | value | target |\n|---|---|---|")
     print(f"| 1. TD3 update, one thread ({size}): ours / reference | {1e3 * t_ours:.2f} ms / {1e3 * t_ref:.2f} ms"
@@ -537,11 +561,12 @@ def main():
     print(f"| 2. BRP, 5 offspring, 256-256, 256 states: median time; within eps | {t_brp:.3f} s; "
           f"{100 * within:.0f}% | <= 0.2 s; 100% |")
     for (h1, h2), table in thr.items():
-        for label, (rate, ratio) in table.items():
-            target = ""
+        for label, (rate, ratio, to_previous) in table.items():
+            value, target = f"{rate:.0f} updates/s ({ratio:.2f}x)", ""
             if label.startswith("population"):
+                value = f"{rate:.0f} updates/s ({ratio:.2f}x; {to_previous:.2f}x the separate row)"
                 target = ">= 3.0x" if (h1, h2) == (64, 64) else ">= 1.2x the separate row; aim 2.0x"
-            print(f"| 3. training throughput, {h1}-{h2}, {label} | {rate:.0f} updates/s ({ratio:.2f}x) | {target} |")
+            print(f"| 3. training throughput, {h1}-{h2}, {label} | {value} | {target} |")
     population = thr[hidden][next(label for label in thr[hidden] if label.startswith("population"))][0]
     if cuda:
         rate, forward = cuda
@@ -561,14 +586,6 @@ def quiet(fn, *a):
     """Runs fn with stdout silenced (the --quick run's progress lines)."""
     with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
         return fn(*a)
-
-
-def cpu_model():
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        return "unknown CPU"
 
 
 if __name__ == "__main__":

@@ -2,11 +2,12 @@
 # The checks that need a GPU or many cores, in one command that fits a short window on such a
 # machine (under 8 minutes on 16 cores with a GPU): the GPU tests (pytest -m cuda), then
 # bench.py --scaling, then one summary line per item. Without a GPU it runs all the same and
-# says which items need one.
+# says which items need one. Exits non-zero if the tests or bench.py did.
 #     bash gpu_check.sh
 set -uo pipefail
 cd "$(dirname "$0")"
 out=$(mktemp -d)
+trap 'rm -rf "$out"' EXIT
 timeout 200 python -m pytest -m cuda -q -rs -p no:cacheprovider > "$out/tests.txt" 2>&1
 echo $? > "$out/tests.rc"
 cat "$out/tests.txt"
@@ -46,4 +47,5 @@ for size, name, rate, ratio in gpu:
     print(f"2. GPU {size}: one run on {name} {rate} updates/s = {ratio}x 1 CPU thread; 1M-step run ~{hours.get(size, '?')}")
 if not gpu and rows:
     print("2. GPU rows (population throughput, roll-out forward, 1M-step time): not measured, they need a CUDA device")
+sys.exit(1 if tests_rc or scaling_rc else 0)
 PY

@@ -38,6 +38,12 @@ def load_state(run_dir):
     except Exception as e:
         raise plumbing.UsageError(f"cannot read a learner from {path} ({type(e).__name__}: {e}); give a run folder "
                                   "of td3_baseline.py or bel.py with a checkpoint, or make one with --make-state") from None
+    try:  # a config.json and checkpoint that read but do not fit together (a hand-edited or older folder)
+        rebuild(cfg, ckpt, "fp32")
+    except (KeyError, RuntimeError, TypeError, ValueError) as e:
+        detail = (str(e).splitlines() or [""])[0][:200]
+        raise plumbing.UsageError(f"{run_dir}'s config.json and checkpoint.pt do not make a learner ({type(e).__name__} "
+                                  f"{detail}); give a folder written by td3_baseline.py or bel.py as it left it") from None
     return cfg, ckpt
 
 
@@ -159,6 +165,7 @@ def build_parser():
 
 
 def numerics(args):
+    plumbing.check_args(args, at_least_1=("batches", "updates"), optional_at_least_1=("threads",))
     if args.make_state:
         return make_state(args.make_state, args.threads)
     if not args.state:

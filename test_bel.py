@@ -2383,7 +2383,7 @@ def test_bench_quick_runs_to_the_end():
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = [line for line in proc.stdout.splitlines() if line.startswith("| ")]
     assert [line.split(".")[0] for line in lines[1:]] == ["| 1", "| 2", "| 3", "| 3", "| 3", "| 4", "| 5"]
-    ratios = [float(re.search(r"\(([\d.]+)x\)", line).group(1)) for line in lines if line.startswith("| 3")]
+    ratios = [float(re.search(r"\(([\d.]+)x[;)]", line).group(1)) for line in lines if line.startswith("| 3")]
     assert ratios[0] == 1.0 and all(r > 0 for r in ratios)
     assert re.search(r"\| 2\. BRP.*\| [\d.]+ s; 100% \|", lines[2]), lines[2]  # every offspring within eps
 
@@ -2747,6 +2747,35 @@ def test_bench_precision_and_numerics_run_on_a_saved_state(first_run, capsys):
     assert all(0 < float(e) < math.inf for e in errors.values()), out
     assert all(0.5 < float(c) <= 1 for c in cosines), out
     assert all(v > 0 for v in drift["fp32 / bf16, same random stream"])
+
+
+@pytest.mark.parametrize("script, argv, message", [
+    ("bench", ["--brp-states", "1024"], "--brp-states does nothing for the table"),
+    ("bench", ["--precision", "--matmul", "bf16"], "--matmul does nothing with --precision"),
+    ("bench", ["--precision", "--scaling"], "--precision and --scaling: give one mode at a time"),
+    ("bench", ["--matmul", "fp16"], "argument --matmul: invalid choice"),
+    ("numerics", ["--threads", "-1"], "--threads must be at least 1, got -1"),
+    ("numerics", ["--updates", "0"], "--updates must be at least 1, got 0"),
+    ("numerics", ["hand-edited"], "config.json and checkpoint.pt do not make a learner (KeyError 'noise_in_action_units')"),
+])
+def test_bench_and_numerics_bad_input_is_one_line_and_exit_2(script, argv, message, first_run, tmp_path, capsys):
+    import bench
+    import numerics
+    if argv == ["hand-edited"]:  # a config.json that reads but lacks what the learner is built from
+        run_dir = tmp_path / "run"
+        shutil.copytree(first_run, run_dir)
+        cfg = json.load(open(run_dir / "config.json"))
+        del cfg["noise_in_action_units"]
+        json.dump(cfg, open(run_dir / "config.json", "w"))
+        argv = ["--state", str(run_dir)]
+    elif script == "numerics":
+        argv = argv + ["--state", first_run]
+    threads = torch.get_num_threads()
+    try:
+        code, err = exit_lines(bench.main if script == "bench" else numerics.main, argv, capsys)
+    finally:
+        torch.set_num_threads(threads)
+    assert code == 2 and len(err) == 1 and message in err[0] and err[0].startswith(f"{script}.py: error:"), err
 
 
 def test_matmul_bf16_rounds_the_hidden_layers_and_keeps_the_output_layer_fp32():
