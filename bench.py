@@ -424,7 +424,8 @@ def scaling(quick, matmul="fp32"):
     rows, batch, cores = random_transitions(2000 if quick else 20000), 64 if quick else 256, os.cpu_count()
     sizes = [(64, 64)] if quick else [(256, 256), (64, 64)]
     print(f"\nmachine: {plumbing.machine()['cpu']}, {cores} cores, torch {torch.__version__}; population of 5, batch {batch}, "
-          f"eq. 8, --matmul {matmul}; learner updates per second (ratio to 1 thread, measured in turns)\n")
+          f"eq. 8, --matmul {matmul}; learner updates per second (ratio to 1 thread: in turns for the thread counts, "
+          "to the 1-thread median for the side-by-side and GPU rows)\n")
     print("| size | configuration | updates/s | ratio to 1 thread |\n|---|---|---|---|")
     for hidden in sizes:
         k = 10 if quick else (60 if hidden[0] > 64 else 300)
@@ -443,7 +444,7 @@ def scaling(quick, matmul="fp32"):
         if torch.cuda.is_available():
             rate, forward = bench_cuda(rows, hidden, batch, k, repeats=3)
             gpu = torch.cuda.get_device_name()
-            print(f"| {size} | one run on {gpu} | {rate:.0f} | {rate / rates[1][0]:.2f}x |")
+            print(f"| {size} | one run on {gpu}, fp32 | {rate:.0f} | {rate / rates[1][0]:.2f}x |")
             print(f"| {size} | roll-out step, batch-1 actor forward: {gpu} / CPU copy | {forward['cuda']:.0f} us / "
                   f"{forward['cpu']:.0f} us | |")
             print(f"| {size} | expected 1M-step BEL run on {gpu} (updates only) | "
