@@ -199,8 +199,8 @@ def bench_throughput(rows, hidden, batch, n_updates, repeats, n=5, matmul="fp32"
     def ratio(r, base):
         return statistics.median(x / y for x, y in zip(r, base))
 
-    rows = list(rates.values())
-    return {c: (statistics.median(r), ratio(r, rows[0]), ratio(r, rows[i - 1]) if i else None)
+    turns = list(rates.values())
+    return {c: (statistics.median(r), ratio(r, turns[0]), ratio(r, turns[i - 1]) if i else None)
             for i, (c, r) in enumerate(rates.items())}
 
 
@@ -334,7 +334,7 @@ def saved_center(run_dir):
         actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
         actor.load_state_dict(torch.load(path, map_location="cpu"))
     except Exception as e:
-        raise plumbing.UsageError(f"cannot load {path} ({type(e).__name__}: {e})") from None
+        raise plumbing.UsageError(f"cannot load a center from {run_dir} ({type(e).__name__}: {e})") from None
     return cfg, actor
 
 

@@ -28,7 +28,8 @@ for name in screens-64-300k control-50k figure3a-bounded figure3bc-bounded bound
         if [ -d "$run" ] && [ ! -e "$out/$name/$(basename "$run")" ]; then
             part="$out/$name/.part-$(basename "$run")"  # a copy cut short is never taken for a run
             mkdir -p "$out/$name" && rm -rf "$part" && cp -r "$run" "$part" && mv "$part" "$out/$name/$(basename "$run")" \
-                && echo "$(date -u '+%F %T') $name/$(basename "$run") from results/"
+                || { echo "$(date -u '+%F %T') cannot copy $run into $out/$name: free some space, then start again"; exit 1; }
+            echo "$(date -u '+%F %T') $name/$(basename "$run") from results/"
         fi
     done
 done

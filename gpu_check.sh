@@ -41,7 +41,7 @@ for size in dict.fromkeys(r[0] for r in rows):
                f"the default --threads (all {threads[-1][0]} cores) is slower than {best[0]}")
     print(f"2. scaling {size}: best one run at {best[0]} thread{'s' * (best[0] > 1)}, {best[1]} updates/s = {best[2]}x 1 thread; "
           f"{verdict}{side}")
-gpu = re.findall(r"^\| (\d+-\d+) \| one run on (.+?) \| (\d+) \| ([\d.]+)x \|$", scaling, re.M)
+gpu = re.findall(r"^\| (\d+-\d+) \| one run on (.+?), fp32 \| (\d+) \| ([\d.]+)x \|$", scaling, re.M)
 hours = dict(re.findall(r"^\| (\d+-\d+) \| expected 1M-step BEL run on .+? \| ([\d.]+ h) \|", scaling, re.M))
 for size, name, rate, ratio in gpu:
     print(f"2. GPU {size}: one run on {name} {rate} updates/s = {ratio}x 1 CPU thread; 1M-step run ~{hours.get(size, '?')}")

@@ -34,13 +34,13 @@ def load_state(run_dir):
     path = os.path.join(run_dir, "checkpoint.pt")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
-        ckpt["learner"], ckpt["buffer"]
+        ckpt["learner"], ckpt["buffer"], ckpt["counters"]["env_steps"]
     except Exception as e:
         raise plumbing.UsageError(f"cannot read a learner from {path} ({type(e).__name__}: {e}); give a run folder "
                                   "of td3_baseline.py or bel.py with a checkpoint, or make one with --make-state") from None
     try:  # a config.json and checkpoint that read but do not fit together (a hand-edited or older folder)
         rebuild(cfg, ckpt, "fp32")
-    except (KeyError, RuntimeError, TypeError, ValueError) as e:
+    except (AttributeError, IndexError, KeyError, RuntimeError, TypeError, ValueError) as e:
         detail = (str(e).splitlines() or [""])[0][:200]
         raise plumbing.UsageError(f"{run_dir}'s config.json and checkpoint.pt do not make a learner ({type(e).__name__} "
                                   f"{detail}); give a folder written by td3_baseline.py or bel.py as it left it") from None

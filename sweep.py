@@ -129,7 +129,9 @@ class Job:
             module.main(["--resume", self.run_dir])
         elif state == "new":
             if os.path.exists(self.run_dir):  # killed before its first checkpoint: nothing in it to keep
-                os.close(lock_run_dir(self.run_dir))  # unless a live run is writing it
+                fd = lock_run_dir(self.run_dir)  # refused if a live run is writing it
+                if fd is not None:
+                    os.close(fd)
                 print(f"{self.run_dir} has no checkpoint: starting it afresh", flush=True)
                 shutil.rmtree(self.run_dir)
             module.main(self.argv + ["--run-dir", self.run_dir])

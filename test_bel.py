@@ -1862,6 +1862,7 @@ def test_a_run_folder_in_use_is_refused_with_one_line(checkpointed_runs, tmp_pat
 
 
 def test_a_filesystem_without_locks_warns_and_goes_on(tmp_path, capsys, monkeypatch):
+    """flock refused by the filesystem (ENOLCK, as some NFS mounts): a warning, and the run goes on."""
     def no_locks(fd, how):
         raise OSError(errno.ENOLCK, os.strerror(errno.ENOLCK))
 
@@ -1869,6 +1870,12 @@ def test_a_filesystem_without_locks_warns_and_goes_on(tmp_path, capsys, monkeypa
     assert plumbing.lock_run_dir(str(tmp_path)) is None
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"warning: cannot lock {tmp_path} on this filesystem ({os.strerror(errno.ENOLCK)})")
+    import sweep  # a sweep job there, on a folder killed before its first checkpoint, starts it afresh
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text("{}")
+    sweep.Job("bel", TINY + ["--total-steps", "400"], str(run_dir))()
+    assert sweep.status(str(run_dir)) == "done"
 
 
 def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
