@@ -2273,7 +2273,10 @@ def test_plot_leaves_out_a_run_before_its_first_evaluation(first_run, tmp_path, 
     with open(young / "eval.csv") as f:
         header = f.readline()
     (young / "eval.csv").write_text(header)
-    plot.main([str(young), first_run, "--out", str(tmp_path / "out")])
+    try:
+        plot.main([str(young), first_run, "--out", str(tmp_path / "out")])
+    except SystemExit as e:  # no matplotlib: the table is written and printed all the same
+        assert e.code == 1
     out = capsys.readouterr()
     assert f"{young} has no evaluation yet; left out" in out.err
     rows = [r for r in out.out.splitlines() if r.startswith("| HalfCheetah-v4")]
