@@ -504,7 +504,8 @@ def test_member_actor_round_trip_is_exact():
 
 def test_twin_critics_and_actors_of_every_member_by_hand():
     """The stacked layout: member i's Q1 is critic row i, its Q2 row n + i, its policy actor row i,
-    each equal to the same network computed by hand; the Q1-only forward equals head 0."""
+    each equal to the same network computed by hand; the Q1-only forward equals head 0, and `act`
+    is every member's policy on one observation."""
     torch.manual_seed(0)
     agent = td3.TD3(OBS, ACT, LOW, HIGH, (8, 8), n=3)
     g = torch.Generator().manual_seed(1)
@@ -519,6 +520,12 @@ def test_twin_critics_and_actors_of_every_member_by_hand():
         for h in range(2):
             torch.testing.assert_close(full[h, i], q_head(agent, agent.critic, h, s[i], a[i], i), rtol=1e-5, atol=1e-6)
     assert not torch.allclose(full[0], full[1]) and not torch.allclose(pi[0], pi[1])
+    o = torch.randn(OBS, generator=g).numpy()
+    acts = agent.act(o)
+    assert acts.shape == (3, ACT)
+    for i in range(3):
+        torch.testing.assert_close(acts[i], policy(agent, agent.actor, torch.from_numpy(o)[None], i)[0],
+                                   rtol=1e-5, atol=1e-6)
 
 
 def test_replay_buffer_round_trip():
@@ -769,6 +776,19 @@ def test_perturb_direction_is_r_z_times_the_step_scale(step, scale_of):
     assert abs(eq7_numpy(actor, child, states) - 0.3) <= 1e-4
 
 
+def test_step_scale_either_side_of_its_floor():
+    """Eq. 6's factor by hand on sensitivities either side of SM-G-SUM's floor of 0.01 and at 0."""
+    sens = [0.0, 1e-4, 0.005, 0.01, 0.02, 3.0]
+    hand = {"literal": [0.0] + [1 / x for x in sens[1:]],
+            "floor": [1.0] + [1 / max(x, 0.01) for x in sens[1:]],
+            "authors": [1 / (0.1 * 100 * x + 1) for x in sens]}  # 0.1 x the 100 states
+    for step, expected in hand.items():
+        scale = brp.step_scale(torch.tensor(sens, dtype=torch.float64), step, n_states=100)
+        assert scale.tolist() == pytest.approx(expected, rel=1e-12), step
+    with pytest.raises(ValueError, match="authors, floor, literal"):
+        brp.step_scale(torch.tensor(sens), "sm-g-sum")
+
+
 @pytest.mark.parametrize("overflow", ["nan", "inf"])
 def test_perturb_literal_step_backs_off_an_overflow(overflow):
     """Eq. 6 taken literally on tiny sensitivities: at the first scale tried (r = 1) the step overflows
@@ -937,6 +957,26 @@ def test_stratified_targets_one_per_bin(seed):
     n = int(torch.randint(1, 9, (1,), generator=g))
     max_delta = float(torch.rand(1, generator=g)) * 2
     check_stratified(brp.stratified_targets(n, max_delta, g), n, max_delta)
+
+
+def test_stratified_targets_are_uniform_within_their_bins_and_shuffled():
+    """Over 2000 draws of 5 targets on [0, 1] (no clip): a target's place within its bin is U[0, 1]
+    (Kolmogorov-Smirnov, 1.95 / sqrt(N) is the 0.1% level), and each rank lands at each of the 5
+    positions equally often: sum over the 25 cells of (O - E)^2 / E is n / (n - 1) chi-square with
+    (n - 1)^2 = 16 degrees of freedom for sums of random permutation matrices (39.25 at 0.1%)."""
+    n, draws = 5, 2000
+    g = torch.Generator().manual_seed(0)
+    within, cells = [], np.zeros((n, n))
+    for _ in range(draws):
+        t = np.array(brp.stratified_targets(n, 1.0, g, floor=0.0))
+        ranks = np.argsort(np.argsort(t))
+        within += list(t * n - ranks)  # rank j lies in bin [j, j + 1] / n
+        cells[ranks, np.arange(n)] += 1
+    u = np.sort(within)
+    ks = np.max(np.maximum(np.arange(1, len(u) + 1) / len(u) - u, u - np.arange(len(u)) / len(u)))
+    assert ks < 1.95 / math.sqrt(len(u)), ks
+    expected = draws / n
+    assert ((cells - expected) ** 2 / expected).sum() * (n - 1) / n < 39.25, cells
 
 
 def test_brp_max_delta_zero_gives_copies_and_negative_raises():
@@ -1113,6 +1153,20 @@ def test_rank_weights(n):
 def make_population(n, seed, hidden=(8,)):
     torch.manual_seed(seed)
     return [td3.Actor(4, 2, np.array([-1.0, 0.0]), np.array([1.0, 2.0]), hidden) for _ in range(n)]
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_rank_order_best_first_and_ties_in_input_order(seed):
+    """Index i comes before j when its return is higher, or equal and i < j: checked pair by pair on
+    returns with many ties."""
+    returns = torch.randint(0, 3, (8,), generator=torch.Generator().manual_seed(seed)).tolist()
+    order = recombine.rank_order(returns)
+    assert sorted(order) == list(range(8))
+    place = {i: k for k, i in enumerate(order)}
+    for i in range(8):
+        for j in range(8):
+            if returns[i] > returns[j] or (returns[i] == returns[j] and i < j):
+                assert place[i] < place[j], (returns, order)
 
 
 @pytest.mark.parametrize("n,seed", [(2, 0), (5, 1), (7, 2)])
