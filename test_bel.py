@@ -1591,10 +1591,15 @@ def test_help_shows_every_default(script):
         assert "(default: 256,256)" in sections["--hidden"]
 
 
-def test_same_seed_same_run(first_run, tmp_path):
-    """Same seed, same CPU, one thread: the second run's evaluation returns are identical."""
+def test_same_seed_same_run(first_run, tmp_path, monkeypatch):
+    """Same seed, same CPU, one thread: the second run's evaluation returns are identical, also when
+    its diagnostics measure BRP's divergence on another number of held-out states (they have their
+    own random stream, so what is logged changes no run)."""
+    monkeypatch.setattr(bel, "HELDOUT_STATES", 300)
     again = tiny_run(tmp_path)
     assert [r["return_mean"] for r in read_eval(again)] == [r["return_mean"] for r in read_eval(first_run)]
+    heldout = [[r["brp_divergence_heldout"] for r in read_rows(d, "population.csv")] for d in (again, first_run)]
+    assert heldout[0] != heldout[1]
     other = tiny_run(tmp_path, "--seed", "1")
     assert [r["return_mean"] for r in read_eval(other)] != [r["return_mean"] for r in read_eval(first_run)]
 
@@ -2016,11 +2021,12 @@ class LoopTrace:
     """Spies on what bel.train hands from one component to the next, recording each value as it
     passes: the noisy roll-outs (actor, return, transitions), the actor loss and step count given
     to TD3.train, the center BRP perturbs and the children it returns, the actors set on the
-    learner, the BTT targets drawn and the actors evaluated. Each spy calls the real function."""
+    learner, the BTT targets drawn and the actors evaluated, and BRP's states and when it ran. Each
+    spy calls the real function."""
 
     def __init__(self, monkeypatch):
         self.rollouts, self.trains, self.brp_centers, self.btt_targets, self.evaluated = [], [], [], [], []
-        self.children, self.actors_set = [], []
+        self.children, self.actors_set, self.brp_states, self.brp_at = [], [], [], []
         real_rollout, real_train, real_brp, real_set = bel.rollout, td3.TD3.train, bel.brp, td3.TD3.set_actors
         real_targets, real_evaluate = bel.stratified_targets, plumbing.evaluate
 
@@ -2034,9 +2040,11 @@ class LoopTrace:
             self.trains.append((n_steps, actor_loss))
             return real_train(learner, buffer, n_steps, actor_loss, generator, progress)
 
-        def perturb_center(center, *a, **k):
+        def perturb_center(center, states, *a, **k):
             self.brp_centers.append(copy.deepcopy(center))
-            children, targets = real_brp(center, *a, **k)
+            self.brp_states.append(states.clone())
+            self.brp_at.append(len(self.rollouts))  # after this many roll-outs
+            children, targets = real_brp(center, states, *a, **k)
             self.children.append([flat(c) for c in children])
             return children, targets
 
@@ -2133,6 +2141,74 @@ def test_the_loop_hands_each_component_the_right_values(tmp_path, monkeypatch):
     buffer = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["buffer"]
     rolled = torch.cat([rows for _, _, rows in trace.rollouts])
     assert buffer["size"] == 400 + len(rolled) and torch.equal(buffer["data"][400:], rolled)
+
+
+def test_the_loop_where_episodes_end_early(tmp_path, monkeypatch):
+    """Hopper's episodes end early and unevenly (tens of steps against the limit of 200), so an
+    iteration no longer ends a generation. Checked against the traced roll-outs: each iteration
+    trains lambda x the mean length of the last roll-outs (first the warm-up's completed episodes);
+    a tell (BRP) comes at the first iteration whose updates since the last tell reach lambda x 200;
+    an evaluation at the first iteration end at or past each multiple of --eval-every; and
+    population.csv's trained divergence is eq. 7 between each offspring and the center it was
+    trained toward. kill -9 after a checkpoint taken inside a generation, then --resume: the
+    uninterrupted run's files."""
+    trace = LoopTrace(monkeypatch)
+    n, limit, every, total = 2, 200, 300, 1400
+    hopper = ["--env", "Hopper-v4", "--n-offspring", str(n), "--total-steps", str(total), "--eval-every", str(every)]
+    whole = tiny_run(tmp_path / "whole", *hopper)
+    lengths = [[len(rows) for _, _, rows in it] for it in trace.iterations(n)]
+    ended = (400 + np.cumsum([sum(it) for it in lengths])).tolist()
+    marks = [m for m in range(every, total + 1, every) if m > 400] + [total]  # the warm-up's evaluation at 400
+    evals = [400] + sorted({min(s for s in ended if s >= m) for m in marks})
+    tells = [at // n - 1 for at in trace.brp_at]  # iterations after which BRP ran
+    kill_at = next(s for s in evals[1:-1] if ended.index(s) not in tells)  # a checkpoint inside a generation
+
+    argv = TINY + hopper + ["--out", str(tmp_path / "killed")]
+    proc = subprocess.Popen([sys.executable, "bel.py", *argv], cwd=HERE, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    for line in proc.stdout:  # each progress line follows that iteration's checkpoint
+        if line.startswith(f"steps {kill_at}/"):
+            proc.kill()
+            break
+    proc.wait()
+    run_dir = str(tmp_path / "killed" / os.listdir(tmp_path / "killed")[0])
+    state = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+    assert state["generation"]["since_tell"] > 0  # inside a generation
+    # The warm-up's episodes from this checkpoint's buffer, which has not wrapped yet (the final one may have).
+    ends = torch.nonzero(state["buffer"]["data"][:400, -1]).flatten().tolist()  # Hopper never reaches 200 here
+    completed = np.diff([-1, *ends]).tolist()
+
+    expected, hand_tells, since = [], [], 0
+    for k in range(len(lengths)):
+        expected.append(round(np.mean(completed if k == 0 else lengths[k - 1]) * n))
+        since += expected[-1]
+        if since >= n * limit:
+            hand_tells.append(k)
+            since = 0
+    assert [s for s, _ in trace.trains] == expected
+    assert tells == hand_tells
+    assert len(set(expected)) > 2 and len(tells) >= 2 and len(tells) < len(lengths) - 2
+
+    assert [int(r["steps"]) for r in read_rows(whole, "eval.csv")] == evals and len(trace.evaluated) == len(evals)
+
+    rows = read_rows(whole, "population.csv")
+    for j, k in enumerate(tells):
+        logged = [r["trained_divergence"] for r in rows if int(r["generation"]) == j]
+        if j == 0:
+            assert logged == [""] * n  # generation 0 was not trained toward a center
+            continue
+        hand = [eq7_numpy(actor, trace.brp_centers[j - 1], trace.brp_states[j]) for actor, _, _ in trace.iterations(n)[k]]
+        assert [float(x) for x in logged] == pytest.approx(hand, rel=1e-5)
+
+    resumed = subprocess.run([sys.executable, "bel.py", "--resume", run_dir], cwd=HERE, capture_output=True,
+                             text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"resuming at {kill_at} env steps" in resumed.stdout
+    for name in ("eval.csv", "population.csv", "generations.csv"):
+        assert read_rows(run_dir, name) == read_rows(whole, name)
+    a, _ = load_center(whole)
+    b, _ = load_center(run_dir)
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
 
 
 def test_the_ensemble_evaluates_its_fittest_offspring(tmp_path, monkeypatch):
