@@ -2273,6 +2273,75 @@ def test_td3_baseline_end_to_end(td3_run):
     assert cfg["lr"] == 3e-4 and cfg["policy_delay"] == 2 and cfg["algo"] == "td3"
 
 
+class EverySecondEpisodeEndsAt(gym.Wrapper):
+    """Terminates every second episode at a chosen step; the others run to the time limit. Records
+    each step's (terminated, truncated)."""
+
+    def __init__(self, env, step):
+        super().__init__(env)
+        self.stop, self.t, self.episode, self.flags = step, 0, -1, []
+
+    def reset(self, **kwargs):
+        self.t, self.episode = 0, self.episode + 1
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        self.t += 1
+        term = term or (self.episode % 2 == 1 and self.t == self.stop)
+        self.flags.append((term, trunc))
+        return obs, r, term, trunc, info
+
+
+def test_td3_baseline_loop_by_hand(tmp_path, monkeypatch):
+    """Fujimoto's loop on Pendulum (bounds +-2, so max_action 2), with terminations and time-limit
+    truncations: exactly --start-steps random actions, then exploration noise of std 0.1 x 2; the
+    learner's target noise 0.2 x 2 clipped at 0.5 x 2; one actor step per two critic steps; and
+    the buffer's done flag is the env's `terminated`, 0 at a truncation (the target bootstraps)."""
+    envs, agents, randoms, stds, actor_steps = [], [], [], [], []
+    real_make, real_random, real_noisy, real_update = td3_baseline.make_env, td3_baseline.random_action, \
+        td3_baseline.noisy_action, td3.TD3.update
+
+    def make_env(env_id, max_episode_steps=None):
+        envs.append(EverySecondEpisodeEndsAt(real_make(env_id, max_episode_steps), 35))
+        return envs[-1]
+
+    def make_agent(*a, **k):
+        agents.append(td3.TD3(*a, **k))
+        return agents[-1]
+
+    def random_action(*a):
+        randoms.append(1)
+        return real_random(*a)
+
+    def noisy_action(action, std, space, generator):
+        stds.append(std.clone())
+        return real_noisy(action, std, space, generator)
+
+    def update(agent, batch, noise, actor_loss=None):
+        out = real_update(agent, batch, noise, actor_loss)
+        actor_steps.append(out[1] is not None)
+        return out
+
+    for name, spy in [("make_env", make_env), ("TD3", make_agent), ("random_action", random_action),
+                      ("noisy_action", noisy_action)]:
+        monkeypatch.setattr(td3_baseline, name, spy)
+    monkeypatch.setattr(td3.TD3, "update", update)
+    # Episodes of 50, 35, 50, ... steps: the run ends with an episode, where its last checkpoint is written.
+    run_dir = td3_baseline.main(["--env", "Pendulum-v1", "--max-episode-steps", "50", "--total-steps", "255",
+                                 "--start-steps", "85", "--eval-every", "255", "--eval-episodes", "1",
+                                 "--hidden", "8,8", "--batch-size", "8", "--threads", "1", "--out", str(tmp_path)])
+    assert len(randoms) == 85 and len(stds) == 170
+    assert all(torch.equal(s, torch.tensor([0.1 * (2.0 - -2.0) / 2])) for s in stds)
+    agent, = agents
+    assert agent.policy_noise.tolist() == pytest.approx([0.4]) and agent.noise_clip.tolist() == pytest.approx([1.0])
+    assert actor_steps == [k % 2 == 1 for k in range(170)]
+    flags = envs[0].flags
+    assert any(term for term, _ in flags) and any(trunc for _, trunc in flags)
+    stored = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["buffer"]["data"][:, -1]
+    assert stored.tolist() == [float(term) for term, _ in flags]
+
+
 def test_td3_baseline_incomplete_checkpoint_is_one_line_and_exit_2(td3_run, tmp_path, capsys):
     import shutil
     run_dir = str(tmp_path / "run")
@@ -2424,6 +2493,42 @@ def test_plot_refuses_to_average_runs_of_other_settings(checkpointed_runs, tmp_p
     code, err = exit_lines(plot.main, [*checkpointed_runs, "--out", str(tmp_path / "out")], capsys)
     assert code == "plot.py: error: the bel runs on HalfCheetah-v4 differ in hidden ([16, 16], [8, 8]); give plot.py one setting at a time"
     assert not os.path.exists(tmp_path / "out")
+
+
+def fake_run(root, seed, steps, returns, wall=600.0, **settings):
+    """A run folder with only what plot.py reads: config.json and eval.csv."""
+    path = root / f"seed{seed}-{len(os.listdir(root))}"
+    path.mkdir()
+    config = {"env": "Pendulum-v1", "algo": "td3", "seed": seed, "eval_every": 100, "lr": 3e-4, **settings}
+    (path / "config.json").write_text(json.dumps(config))
+    lines = ["steps,generation,updates,wall_time,update_time,return_mean,return_std"]
+    lines += [f"{s},0,0,{wall},0,{r},0" for s, r in zip(steps, returns)]
+    (path / "eval.csv").write_text("\n".join(lines) + "\n")
+    return str(path)
+
+
+def test_plot_curve_and_table_of_seeds_on_other_grids(tmp_path):
+    """Three seeds evaluated at different steps and for different lengths, given out of order: the
+    curve is the mean and population std (ddof 0) over seeds at the steps every seed has; the table
+    row's env steps are the shortest seed's, its finals in seed order; a seed of another lr is refused."""
+    import statistics
+    import plot
+    grids = {0: ([100, 200, 300, 400], [1.0, 2.0, 3.0, 4.0]), 1: ([100, 300, 400, 500], [10.0, 30.0, 40.0, 50.0]),
+             2: ([100, 200, 300], [-5.0, 0.0, 7.0])}
+    paths = [fake_run(tmp_path, seed, *grids[seed], wall=600.0 * (seed + 1)) for seed in (2, 0, 1)]
+    runs = [plot.load_run(p) for p in paths]
+    steps, mean, std = plot.curve(runs)
+    assert steps.tolist() == [100, 300]
+    at = {s: [dict(zip(*grids[seed]))[s] for seed in (0, 1, 2)] for s in (100, 300)}
+    assert mean.tolist() == pytest.approx([statistics.mean(at[s]) for s in (100, 300)])
+    assert std.tolist() == pytest.approx([statistics.pstdev(at[s]) for s in (100, 300)])
+    cells = [c.strip() for c in plot.table(plot.group_runs(runs)).splitlines()[2].split("|")[1:-1]]
+    finals = [grids[seed][1][-1] for seed in (0, 1, 2)]
+    assert cells[2:5] == ["0-2", "300", f"{statistics.mean(finals):.1f} ± {statistics.pstdev(finals):.1f}"]
+    assert cells[6:8] == [" / ".join(f"{x:.1f}" for x in finals), "20 min"]
+    other = plot.load_run(fake_run(tmp_path, 3, [100], [0.0], lr=1e-3))
+    with pytest.raises(SystemExit, match=r"the td3 runs on Pendulum-v1 differ in lr \(0\.0003, 0\.001\)"):
+        plot.group_runs(runs + [other])
 
 
 def test_plot_keeps_bf16_runs_apart_from_fp32_ones(bf16_run, first_run):
