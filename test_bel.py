@@ -2531,6 +2531,37 @@ def test_plot_curve_and_table_of_seeds_on_other_grids(tmp_path):
         plot.group_runs(runs + [other])
 
 
+def test_plot_draws_the_curve_and_the_divergences_it_reads(tmp_path):
+    """learning_curves.png: the line is the mean over seeds at their common steps; diversity.png: BRP's
+    panel is brp_divergence against brp_target, BTT's trained_divergence against btt_target, per
+    offspring row of population.csv, generation 0 (no BTT target yet) left out."""
+    matplotlib = pytest.importorskip("matplotlib")
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import plot
+    population = [(0, 0.05, 0.051, "", ""), (1, 0.02, 0.019, 0.03, 0.04), (1, 0.08, 0.083, 0.09, 0.07),
+                  (2, 0.06, 0.058, 0.01, 0.02)]
+    paths = []
+    for seed, grid in ((0, ([100, 200], [1.0, 3.0])), (1, ([100, 200], [2.0, 7.0]))):
+        paths.append(fake_run(tmp_path, seed, *grid, algo="bel", brp_max_delta=0.1, alpha=1.0, recombine="linear",
+                              brp_step="authors"))
+        lines = ["generation,offspring,brp_target,brp_divergence,btt_target,trained_divergence,return"]
+        lines += [f"{g},0,{a},{b},{c},{d},0" for g, a, b, c, d in population] if seed == 0 else []
+        (tmp_path / os.path.basename(paths[-1]) / "population.csv").write_text("\n".join(lines) + "\n")
+    runs = [plot.load_run(p) for p in paths]
+    plt.close("all")
+    plot.plot_curves(plt, plot.group_runs(runs), str(tmp_path / "curves.png"))
+    x, y = plt.gcf().axes[0].lines[0].get_data()
+    assert list(x) == [100, 200] and list(y) == [1.5, 5.0]
+    plt.close("all")
+    assert plot.plot_diversity(plt, runs, str(tmp_path / "diversity.png"))
+    brp_ax, btt_ax = plt.gcf().axes[:2]
+    kept = [row for row in population if row[3] != ""]
+    assert brp_ax.collections[0].get_offsets().tolist() == [[a, b] for _, a, b, _, _ in kept]
+    assert btt_ax.collections[0].get_offsets().tolist() == [[c, d] for _, _, _, c, d in kept]
+    plt.close("all")
+
+
 def test_plot_keeps_bf16_runs_apart_from_fp32_ones(bf16_run, first_run):
     """plot.py's table gives a --matmul bf16 run its own row beside the fp32 run of the same algorithm
     and seed, each with its own final return from its own eval.csv."""
