@@ -19,6 +19,7 @@ import csv
 import errno
 import functools
 import io
+import itertools
 import json
 import math
 import os
@@ -961,22 +962,22 @@ def test_stratified_targets_one_per_bin(seed):
 
 def test_stratified_targets_are_uniform_within_their_bins_and_shuffled():
     """Over 2000 draws of 5 targets on [0, 1] (no clip): a target's place within its bin is U[0, 1]
-    (Kolmogorov-Smirnov, 1.95 / sqrt(N) is the 0.1% level), and each rank lands at each of the 5
-    positions equally often: sum over the 25 cells of (O - E)^2 / E is n / (n - 1) chi-square with
-    (n - 1)^2 = 16 degrees of freedom for sums of random permutation matrices (39.25 at 0.1%)."""
+    (Kolmogorov-Smirnov, 1.95 / sqrt(N) is the 0.1% level), and the 120 orders of the ranks are
+    equally likely (Pearson's chi-square, 119 degrees of freedom: 172.4 at 0.1%)."""
     n, draws = 5, 2000
     g = torch.Generator().manual_seed(0)
-    within, cells = [], np.zeros((n, n))
+    within, orders = [], collections.Counter()
     for _ in range(draws):
         t = np.array(brp.stratified_targets(n, 1.0, g, floor=0.0))
         ranks = np.argsort(np.argsort(t))
         within += list(t * n - ranks)  # rank j lies in bin [j, j + 1] / n
-        cells[ranks, np.arange(n)] += 1
+        orders[tuple(ranks)] += 1
     u = np.sort(within)
     ks = np.max(np.maximum(np.arange(1, len(u) + 1) / len(u) - u, u - np.arange(len(u)) / len(u)))
     assert ks < 1.95 / math.sqrt(len(u)), ks
-    expected = draws / n
-    assert ((cells - expected) ** 2 / expected).sum() * (n - 1) / n < 39.25, cells
+    expected = draws / math.factorial(n)
+    counts = [orders[p] for p in itertools.permutations(range(n))]
+    assert sum((c - expected) ** 2 / expected for c in counts) < 172.4, orders
 
 
 def test_brp_max_delta_zero_gives_copies_and_negative_raises():
@@ -2144,7 +2145,7 @@ def test_the_loop_hands_each_component_the_right_values(tmp_path, monkeypatch):
 
 
 def test_the_loop_where_episodes_end_early(tmp_path, monkeypatch):
-    """Hopper's episodes end early and unevenly (tens of steps against the limit of 200), so an
+    """Hopper's episodes end early and unevenly (mostly under 60 steps, the limit is 200), so an
     iteration no longer ends a generation. Checked against the traced roll-outs: each iteration
     trains lambda x the mean length of the last roll-outs (first the warm-up's completed episodes);
     a tell (BRP) comes at the first iteration whose updates since the last tell reach lambda x 200;
@@ -2153,7 +2154,7 @@ def test_the_loop_where_episodes_end_early(tmp_path, monkeypatch):
     trained toward. kill -9 after a checkpoint taken inside a generation, then --resume: the
     uninterrupted run's files."""
     trace = LoopTrace(monkeypatch)
-    n, limit, every, total = 2, 200, 300, 1400
+    n, limit, every, total = 2, 200, 150, 1400
     hopper = ["--env", "Hopper-v4", "--n-offspring", str(n), "--total-steps", str(total), "--eval-every", str(every)]
     whole = tiny_run(tmp_path / "whole", *hopper)
     lengths = [[len(rows) for _, _, rows in it] for it in trace.iterations(n)]
@@ -2161,7 +2162,8 @@ def test_the_loop_where_episodes_end_early(tmp_path, monkeypatch):
     marks = [m for m in range(every, total + 1, every) if m > 400] + [total]  # the warm-up's evaluation at 400
     evals = [400] + sorted({min(s for s in ended if s >= m) for m in marks})
     tells = [at // n - 1 for at in trace.brp_at]  # iterations after which BRP ran
-    kill_at = next(s for s in evals[1:-1] if ended.index(s) not in tells)  # a checkpoint inside a generation
+    kill_at = next((s for s in evals[1:-1] if ended.index(s) not in tells), None)  # a checkpoint inside a generation
+    assert kill_at is not None, (evals, tells)
 
     argv = TINY + hopper + ["--out", str(tmp_path / "killed")]
     proc = subprocess.Popen([sys.executable, "bel.py", *argv], cwd=HERE, stdout=subprocess.PIPE,
@@ -2175,7 +2177,8 @@ def test_the_loop_where_episodes_end_early(tmp_path, monkeypatch):
     state = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
     assert state["generation"]["since_tell"] > 0  # inside a generation
     # The warm-up's episodes from this checkpoint's buffer, which has not wrapped yet (the final one may have).
-    ends = torch.nonzero(state["buffer"]["data"][:400, -1]).flatten().tolist()  # Hopper never reaches 200 here
+    # Random actions topple Hopper long before 200 steps, so every warm-up episode ends in a termination.
+    ends = torch.nonzero(state["buffer"]["data"][:400, -1]).flatten().tolist()
     completed = np.diff([-1, *ends]).tolist()
 
     expected, hand_tells, since = [], [], 0
@@ -2319,8 +2322,9 @@ def test_td3_baseline_loop_by_hand(tmp_path, monkeypatch):
         return real_noisy(action, std, space, generator)
 
     def update(agent, batch, noise, actor_loss=None):
+        before = flat(agent.actor)
         out = real_update(agent, batch, noise, actor_loss)
-        actor_steps.append(out[1] is not None)
+        actor_steps.append(not torch.equal(before, flat(agent.actor)))
         return out
 
     for name, spy in [("make_env", make_env), ("TD3", make_agent), ("random_action", random_action),
@@ -2531,6 +2535,21 @@ def test_plot_curve_and_table_of_seeds_on_other_grids(tmp_path):
         plot.group_runs(runs + [other])
 
 
+class KeepAxes:
+    """matplotlib.pyplot for plot.py's drawing functions, keeping the axes of each figure made."""
+
+    def __init__(self, plt):
+        self.plt, self.axes = plt, []
+
+    def __getattr__(self, name):
+        return getattr(self.plt, name)
+
+    def subplots(self, *args, **kwargs):
+        fig, axes = self.plt.subplots(*args, **kwargs)
+        self.axes.append(np.ravel(axes))
+        return fig, axes
+
+
 def test_plot_draws_the_curve_and_the_divergences_it_reads(tmp_path):
     """learning_curves.png: the line is the mean over seeds at their common steps; diversity.png: BRP's
     panel is brp_divergence against brp_target, BTT's trained_divergence against btt_target, per
@@ -2549,13 +2568,12 @@ def test_plot_draws_the_curve_and_the_divergences_it_reads(tmp_path):
         lines += [f"{g},0,{a},{b},{c},{d},0" for g, a, b, c, d in population] if seed == 0 else []
         (tmp_path / os.path.basename(paths[-1]) / "population.csv").write_text("\n".join(lines) + "\n")
     runs = [plot.load_run(p) for p in paths]
-    plt.close("all")
-    plot.plot_curves(plt, plot.group_runs(runs), str(tmp_path / "curves.png"))
-    x, y = plt.gcf().axes[0].lines[0].get_data()
+    kept_plt = KeepAxes(plt)
+    plot.plot_curves(kept_plt, plot.group_runs(runs), str(tmp_path / "curves.png"))
+    x, y = kept_plt.axes[0][0].lines[0].get_data()
     assert list(x) == [100, 200] and list(y) == [1.5, 5.0]
-    plt.close("all")
-    assert plot.plot_diversity(plt, runs, str(tmp_path / "diversity.png"))
-    brp_ax, btt_ax = plt.gcf().axes[:2]
+    assert plot.plot_diversity(kept_plt, runs, str(tmp_path / "diversity.png"))
+    brp_ax, btt_ax = kept_plt.axes[1]
     kept = [row for row in population if row[3] != ""]
     assert brp_ax.collections[0].get_offsets().tolist() == [[a, b] for _, a, b, _, _ in kept]
     assert btt_ax.collections[0].get_offsets().tolist() == [[c, d] for _, _, _, c, d in kept]
