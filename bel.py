@@ -29,7 +29,7 @@ from brp import STEPS, brp, divergence, rare_units, sensitivity, step_stats, str
 from btt import btt_loss
 from plumbing import (Run, RunError, UsageError, add_matmul_arg, add_noise_args, add_run_dir_args, check_args, cli,
                       env_rng, load_config, make_env, parser, positive_ints, quiet_known_warnings, random_action,
-                      resume_args, rollout, set_threads, stream_seeds)
+                      resume_args, rollout, set_threads, stream_seeds, warn_if_nothing_trains)
 from recombine import distill, recombine
 from td3 import TD3, Actor, ReplayBuffer, linears, transition_rows
 
@@ -91,6 +91,8 @@ def parse_args(argv=None):
                          "--device cuda was asked for but torch sees no CUDA device; use --device cpu")
     if args.video and not args.play:
         raise UsageError("--video goes with --play RUN_DIR")
+    if not args.play:
+        warn_if_nothing_trains(args, "warmup_steps")
     return args
 
 
@@ -138,7 +140,7 @@ class Population:
             self.run.restore(self.load)
         verb = f"resuming at {self.run.env_steps} env steps" if args.resume else "starting"
         print(f"{self.run.algo} on {args.env}, lambda={n}, {args.total_steps} env steps, one batched learner on "
-              f"{args.device} ({threads} threads): {verb} -> {self.run.dir}", flush=True)
+              f"{args.device} ({threads} thread{'s' * (threads != 1)}): {verb} -> {self.run.dir}", flush=True)
 
     def warm_up(self):
         """Uniformly random actions into the shared buffer; then the (random) center's evaluation, if one

@@ -230,7 +230,7 @@ def plot_center_weights(plt, runs, path):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="+", help="run folders written by bel.py or td3_baseline.py")
-    p.add_argument("--out", default="results", help="folder for results.md and the PNGs")
+    p.add_argument("--out", default="results", help="folder for results.md and the PNGs (default: results)")
     p.add_argument("--weights-also", nargs="*", default=[], metavar="RUN_DIR",
                    help="more runs for center_weights.png only (earlier BEL runs to compare), not in the table or curves")
     p.add_argument("--until", type=int, default=None, metavar="ENV_STEPS",

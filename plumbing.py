@@ -68,7 +68,7 @@ class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 def parser(script, description):
     """An argparse parser whose errors are UsageErrors (one line, exit 2) and whose --help shows defaults."""
-    p = argparse.ArgumentParser(description=description, formatter_class=DefaultsHelpFormatter,
+    p = argparse.ArgumentParser(prog=script, description=description, formatter_class=DefaultsHelpFormatter,
                                 allow_abbrev=False)  # an option is its whole name: sweep.py passes them on
 
     def error(message):
@@ -99,6 +99,10 @@ def resume_args(build_parser, argv):
         return args
     given = {a.split("=")[0] for a in argv if a.startswith("--")}
     cfg = load_config(args.resume)
+    made_by = "td3_baseline.py" if cfg.get("algo") == "td3" else "bel.py"
+    if build_parser().prog != made_by:
+        raise UsageError(f"{args.resume} is a {cfg.get('algo')} run of {made_by}: resume it with "
+                         f"python {made_by} --resume {args.resume}")
     if "--matmul" in given:
         raise UsageError(f"{args.resume} was made with --matmul {cfg.get('matmul', 'fp32')} and a resume keeps it: "
                          "drop --matmul (a run in the other precision is a new run)")
@@ -109,6 +113,16 @@ def resume_args(build_parser, argv):
     vars(args).update({k: v for k, v in cfg.items() if k in vars(args)}, **keep)
     args.hidden = tuple(args.hidden)
     return args
+
+
+def warn_if_nothing_trains(args, random_steps):
+    """One line where the random steps before training (`random_steps`: "warmup_steps" or "start_steps")
+    take the whole --total-steps: legal, but the run trains no learner."""
+    steps = getattr(args, random_steps)
+    if not args.resume and steps >= args.total_steps:
+        flag = "--" + random_steps.replace("_", "-")
+        print(f"warning: {flag} {steps} is not below --total-steps {args.total_steps}: this run takes random actions "
+              f"only and trains no learner (give a smaller {flag})", file=sys.stderr, flush=True)
 
 
 def add_matmul_arg(p):
@@ -202,7 +216,7 @@ def make_env(env_id, max_episode_steps=None, **kwargs):
     try:
         env = gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError) as e:  # ImportError: a "module:Env" id whose module is missing
-        raise UsageError(f"cannot make env {env_id!r}: {e} (try --env HalfCheetah-v4)") from None
+        raise UsageError(f"cannot make env {env_id!r}: {e}; an id such as HalfCheetah-v4") from None
     space = env.action_space
     if not isinstance(space, gym.spaces.Box):
         raise UsageError(f"env {env_id!r} has a {type(space).__name__} action space; BEL needs a bounded Box")

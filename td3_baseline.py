@@ -16,7 +16,7 @@ import torch
 
 from plumbing import (Run, UsageError, add_matmul_arg, add_noise_args, add_run_dir_args, check_args, cli, env_rng,
                       make_env, noisy_action, parser, positive_ints, quiet_known_warnings, random_action, resume_args,
-                      set_threads, stream_seeds)
+                      set_threads, stream_seeds, warn_if_nothing_trains)
 from td3 import TD3, ReplayBuffer
 
 
@@ -51,6 +51,7 @@ def parse_args(argv=None):
         raise UsageError(f"{args.resume} was made with --device cuda and torch sees no CUDA device here; resume it "
                          "where CUDA is" if args.resume else
                          "--device cuda was asked for but torch sees no CUDA device; use --device cpu")
+    warn_if_nothing_trains(args, "start_steps")
     return args
 
 

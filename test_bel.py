@@ -1568,6 +1568,30 @@ def test_noise_conventions_on_bounds_not_one(script, tmp_path):
     assert ("in action units" if script == "bel" else "times max_action") in help_text
 
 
+@pytest.mark.parametrize("script, flag", [("bel", "--warmup-steps"), ("td3_baseline", "--start-steps")])
+def test_random_steps_that_take_the_whole_run_are_warned_of(script, flag, capsys):
+    """As many random steps before training (bel.py's warm-up, the TD3 baseline's start steps) as
+    --total-steps: one warning line, for such a run trains no learner; one env step more, none."""
+    parse = {"bel": bel.parse_args, "td3_baseline": td3_baseline.parse_args}[script]
+    parse(["--total-steps", "300", flag, "300"])
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith(f"warning: {flag} 300 is not below --total-steps 300"), err
+    parse(["--total-steps", "301", flag, "300"])
+    assert capsys.readouterr().err == ""
+
+
+def test_a_run_resumed_by_the_other_script_is_one_line(first_run, td3_run, capsys):
+    """bel.py --resume on a TD3 baseline run, td3_baseline.py --resume on a BEL run: one line naming
+    the script that resumes it, exit 2, the run untouched."""
+    for main, run_dir, script, other, algo in ((bel.main, td3_run, "bel.py", "td3_baseline.py", "td3"),
+                                               (td3_baseline.main, first_run, "td3_baseline.py", "bel.py", "bel")):
+        before = {name: open(os.path.join(run_dir, name), "rb").read() for name in ("config.json", "eval.csv")}
+        code, err = exit_lines(main, ["--resume", run_dir], capsys)
+        assert code == 2 and err == [f"{script}: error: {run_dir} is a {algo} run of {other}: resume it with "
+                                     f"python {other} --resume {run_dir}"]
+        assert before == {name: open(os.path.join(run_dir, name), "rb").read() for name in before}
+
+
 def test_td3_evaluates_every_5000_steps_by_default():
     """td3.py's default evaluation interval is Fujimoto's eval_freq, 5e3."""
     help_text = " ".join(td3_baseline.build_parser().format_help().split())
