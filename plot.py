@@ -68,19 +68,25 @@ def load_run(path, until=None):
     except (OSError, ValueError) as e:
         raise SystemExit(f"plot.py: error: {path} is not a complete run folder ({e})")
     pop_path, gen_path = os.path.join(path, "population.csv"), os.path.join(path, "generations.csv")
-    # Evaluations happen when a multiple of eval_every is crossed; label each by that multiple.
-    every = cfg["eval_every"]
+    # Evaluations happen when a multiple of eval_every is crossed, and at the end: label each by that
+    # multiple, and the last by --total-steps, which need not be one.
+    every, total = cfg["eval_every"], cfg.get("total_steps")
+
+    def grid(row):
+        steps = int(row["steps"])
+        return total if total is not None and steps >= total else steps // every * every
+
     population = read_csv(pop_path) if os.path.exists(pop_path) else []
     generations = read_csv(gen_path) if os.path.exists(gen_path) else []
-    cut = until is not None and rows and int(rows[-1]["steps"]) // every * every > until
+    cut = until is not None and rows and grid(rows[-1]) > until
     if cut:
-        rows = [r for r in rows if int(r["steps"]) // every * every <= until]
+        rows = [r for r in rows if grid(r) <= until]
         if not rows:
             raise SystemExit(f"plot.py: error: {path} has no evaluation at or before --until {until}")
         last = int(rows[-1]["generation"])  # the generation under way then, kept as a resume keeps it
         population = [r for r in population if int(r["generation"]) < last]
         generations = [g for g in generations if int(g["generation"]) <= last]
-    steps = np.array([int(r["steps"]) // every * every for r in rows])
+    steps = np.array([grid(r) for r in rows])
     return {"path": path, "env": cfg["env"], "algo": label(cfg), "seed": cfg["seed"], "code": code(cfg), "config": cfg,
             "steps": steps, "returns": np.array([float(r["return_mean"]) for r in rows]),
             "wall_time": float(rows[-1]["wall_time"]) if rows else float("nan"),

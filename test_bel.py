@@ -2559,6 +2559,19 @@ def test_plot_curve_and_table_of_seeds_on_other_grids(tmp_path):
         plot.group_runs(runs + [other])
 
 
+def test_plot_labels_the_last_evaluation_by_the_runs_total_steps(tmp_path):
+    """1400 env steps evaluated every 400: the evaluations at 400, 812 and 1203 env steps are labelled
+    by the multiples of 400 they crossed, the last, at the end, by 1400, not by 1200 beside the one
+    before; the table's env steps read 1400, and --until 1300 leaves it out."""
+    import plot
+    path = fake_run(tmp_path, 0, [400, 812, 1203, 1405], [1.0, 2.0, 3.0, 4.0], eval_every=400, total_steps=1400)
+    run = plot.load_run(path)
+    assert run["steps"].tolist() == [400, 800, 1200, 1400]
+    cells = [c.strip() for c in plot.table(plot.group_runs([run])).splitlines()[2].split("|")[1:-1]]
+    assert cells[3:5] == ["1400", "4.0 ± 0.0"]
+    assert plot.load_run(path, until=1300)["steps"].tolist() == [400, 800, 1200]
+
+
 class KeepAxes:
     """matplotlib.pyplot for plot.py's drawing functions, keeping the axes of each figure made."""
 
