@@ -34,6 +34,8 @@ GRID_OPTIONS = {"--env", "--seed", "--run-dir", "--resume", "--play", "--ensembl
 
 def build_parser():
     p = parser("sweep.py", __doc__.split("\n")[0])
+    p.epilog = ("Any other option (--total-steps, --hidden, ...) goes to every run whose script takes it: "
+                "python bel.py --help, python td3_baseline.py --help.")
     p.add_argument("--envs", required=True, help="comma-separated gymnasium env ids")
     p.add_argument("--seeds", required=True, help="a range such as 0-9, or a list such as 0,3,7")
     p.add_argument("--algos", required=True, help=f"comma-separated, of {', '.join(ALGOS)}")
