@@ -1679,7 +1679,7 @@ def test_out_that_cannot_be_created_is_one_line_and_exit_2(script, tmp_path, cap
     blocker = tmp_path / "a_file"
     blocker.write_text("")
     main = {"bel.py": bel.main, "td3_baseline.py": td3_baseline.main}[script]
-    code, err = exit_lines(main, ["--out", str(blocker / "runs"), "--total-steps", "10"], capsys)
+    code, err = exit_lines(main, ["--out", str(blocker / "runs"), "--total-steps", "100000"], capsys)
     assert code == 2 and len(err) == 1 and "cannot create a run folder" in err[0], err
     assert "Not a directory" in err[0] and err[0].startswith(f"{script}: error:")
 
