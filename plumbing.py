@@ -101,7 +101,7 @@ def resume_args(build_parser, argv):
     cfg = load_config(args.resume)
     made_by = "td3_baseline.py" if cfg.get("algo") == "td3" else "bel.py"
     if build_parser().prog != made_by:
-        raise UsageError(f"{args.resume} is a {cfg.get('algo')} run of {made_by}: resume it with "
+        raise UsageError(f"{args.resume} is a {cfg.get('algo', 'bel')} run of {made_by}: resume it with "
                          f"python {made_by} --resume {args.resume}")
     if "--matmul" in given:
         raise UsageError(f"{args.resume} was made with --matmul {cfg.get('matmul', 'fp32')} and a resume keeps it: "
@@ -216,7 +216,7 @@ def make_env(env_id, max_episode_steps=None, **kwargs):
     try:
         env = gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError) as e:  # ImportError: a "module:Env" id whose module is missing
-        raise UsageError(f"cannot make env {env_id!r}: {e}; an id such as HalfCheetah-v4") from None
+        raise UsageError(f"cannot make env {env_id!r}: {str(e).rstrip('.')} (an id such as HalfCheetah-v4)") from None
     space = env.action_space
     if not isinstance(space, gym.spaces.Box):
         raise UsageError(f"env {env_id!r} has a {type(space).__name__} action space; BEL needs a bounded Box")

@@ -17,7 +17,9 @@ and exits 1 if a job failed. With SLURM it submits and returns; call it again on
 done for the table. A run folder is used by one process at a time: a second sweep over the same
 folders stops each job it starts with one line.
 """
+import contextlib
 import importlib
+import io
 import os
 import shutil
 import sys
@@ -107,11 +109,15 @@ def parse_args(argv=None):
         for s in takers:
             args.options[s] += group
     if args.cluster == "local":  # each new run's own checks (ranges, --device) before any job starts; with
-        for job in (j for j in jobs(args) if status(j.run_dir) == "new"):  # SLURM each job makes them where it runs
-            try:
-                importlib.import_module(job.script).parse_args(job.argv + ["--run-dir", job.run_dir])
-            except UsageError as e:
-                raise UsageError(f"{os.path.basename(job.run_dir)}: {e}") from None
+        warnings = io.StringIO()  # SLURM each job makes them where it runs
+        with contextlib.redirect_stderr(warnings):
+            for job in (j for j in jobs(args) if status(j.run_dir) == "new"):
+                try:
+                    importlib.import_module(job.script).parse_args(job.argv + ["--run-dir", job.run_dir])
+                except UsageError as e:
+                    raise UsageError(f"{os.path.basename(job.run_dir)}: {e}") from None
+        for line in dict.fromkeys(warnings.getvalue().splitlines()):  # once, not once per run
+            print(line, file=sys.stderr, flush=True)
     return args
 
 

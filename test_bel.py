@@ -2865,6 +2865,18 @@ def test_bad_grid_is_one_line_and_exit_2_before_any_job(change, message, tmp_pat
     assert not os.path.exists(tmp_path / "sweep")
 
 
+def test_a_grid_warns_once_of_runs_that_train_nothing(tmp_path, capsys):
+    """A grid whose --total-steps is below TD3's 25k start steps and BEL's 10k warm-up: each
+    script's warning once, not once per run, and the grid goes on."""
+    import sweep
+    sweep.parse_args(["--envs", "HalfCheetah-v4", "--seeds", "0-2", "--algos", "bel,td3-ensemble,td3",
+                      "--out", str(tmp_path / "sweep"), "--total-steps", "2000"])
+    warned = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning:")]
+    assert sorted(warned) == sorted(f"warning: {flag} {steps} is not below --total-steps 2000: this run takes random "
+                                    f"actions only and trains no learner (give a smaller {flag})"
+                                    for flag, steps in (("--start-steps", 25000), ("--warmup-steps", 10000)))
+
+
 def test_an_ablations_own_flag_wins_over_a_run_option():
     """--alpha 0.5 beside bel and bel-no-btt: bel runs with alpha 0.5, bel-no-btt keeps its alpha 0
     (Figure 3b's no-BTT arm), each in its folder."""
