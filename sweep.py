@@ -108,15 +108,17 @@ def parse_args(argv=None):
             raise UsageError(f"no script of this grid takes {' '.join(group)} ({', '.join(s + '.py' for s in scripts)})")
         for s in takers:
             args.options[s] += group
-    if args.cluster == "local":  # each new run's own checks (ranges, --device) before any job starts; with
-        warnings = io.StringIO()  # SLURM each job makes them where it runs
+    # Each new run's own checks (ranges, --device) before any job starts; with SLURM each job makes them where
+    # it runs. Their warnings are printed once, not once per run.
+    if args.cluster == "local":
+        warnings = io.StringIO()
         with contextlib.redirect_stderr(warnings):
             for job in (j for j in jobs(args) if status(j.run_dir) == "new"):
                 try:
                     importlib.import_module(job.script).parse_args(job.argv + ["--run-dir", job.run_dir])
                 except UsageError as e:
                     raise UsageError(f"{os.path.basename(job.run_dir)}: {e}") from None
-        for line in dict.fromkeys(warnings.getvalue().splitlines()):  # once, not once per run
+        for line in dict.fromkeys(warnings.getvalue().splitlines()):
             print(line, file=sys.stderr, flush=True)
     return args
 
