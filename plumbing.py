@@ -94,15 +94,16 @@ RESUME_OPTIONS = {"--resume", "--threads"}
 def resume_args(build_parser, argv):
     """Parses argv; with --resume RUN_DIR the settings are RUN_DIR/config.json's, and only
     --threads may be given besides (without it, the thread count the run used: the same run)."""
-    args = build_parser().parse_args(argv)
+    args, _ = build_parser().parse_known_args(argv)  # a flag of the other script's: its name below, not argparse's
     if not args.resume:
-        return args
+        return build_parser().parse_args(argv)
     given = {a.split("=")[0] for a in argv if a.startswith("--")}
     cfg = load_config(args.resume)
     made_by = "td3_baseline.py" if cfg.get("algo") == "td3" else "bel.py"
     if build_parser().prog != made_by:
         raise UsageError(f"{args.resume} is a {cfg.get('algo', 'bel')} run of {made_by}: resume it with "
                          f"python {made_by} --resume {args.resume}")
+    build_parser().parse_args(argv)  # argparse's own error for anything it does not know
     if "--matmul" in given:
         raise UsageError(f"{args.resume} was made with --matmul {cfg.get('matmul', 'fp32')} and a resume keeps it: "
                          "drop --matmul (a run in the other precision is a new run)")
@@ -528,7 +529,8 @@ class Run:
                               keep=(lambda r: int(r["generation"]) <= gen) if args.resume else None) if population else None
         if args.matmul == "bf16" and args.device == "cpu" and not cpu_bf16():
             print("--matmul bf16: this CPU has no bf16 matrix units (it lacks amx_bf16 and avx512_bf16), so the "
-                  "learner's matmuls round to bf16 as elsewhere but run no faster here, maybe slower", file=sys.stderr, flush=True)
+                  "learner's matmuls round to bf16 as elsewhere but run slower than fp32 here (a tenth of its speed at "
+                  "256-256 on an AVX2 EPYC)", file=sys.stderr, flush=True)
         self.start = time.time() - self.wall_time
         self.rate, self.last_line = RecentRate(steps), time.monotonic()
 

@@ -24,9 +24,9 @@ On the CPU, call torch.set_flush_denormal(True) before torch starts its threads,
 
 `matmul="bf16"` runs the hidden layers' matmuls of `train` (forward and backward: online and target
 networks) in bf16 with fp32 sums, by autocast: faster on CPUs with bf16 matrix units (amx_bf16,
-avx512_bf16), the same rounding but no faster elsewhere. Weights, Adam's moments, the learner's output
-layers, targets and losses stay fp32; a caller's plain nn.Linear modules (eq. 8's center) run wholly
-in bf16. On CUDA it means TF32 in every layer.
+avx512_bf16), the same rounding but far slower elsewhere (a tenth of fp32's speed on an AVX2 CPU).
+Weights, Adam's moments, the learner's output layers, targets and losses stay fp32; a caller's plain
+nn.Linear modules (eq. 8's center) run wholly in bf16. On CUDA it means TF32 in every layer.
 """
 import contextlib
 import copy

@@ -28,6 +28,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import gymnasium as gym
@@ -1582,13 +1583,15 @@ def test_random_steps_that_take_the_whole_run_are_warned_of(script, flag, capsys
 
 def test_a_run_resumed_by_the_other_script_is_one_line(first_run, td3_run, capsys):
     """bel.py --resume on a TD3 baseline run, td3_baseline.py --resume on a BEL run: one line naming
-    the script that resumes it, exit 2, the run untouched."""
-    for main, run_dir, script, other, algo in ((bel.main, td3_run, "bel.py", "td3_baseline.py", "td3"),
-                                               (td3_baseline.main, first_run, "td3_baseline.py", "bel.py", "bel")):
+    the script that resumes it, exit 2, the run untouched; also with a flag that only the other script takes."""
+    for main, run_dir, script, other, algo, flag in (
+            (bel.main, td3_run, "bel.py", "td3_baseline.py", "td3", "--start-steps"),
+            (td3_baseline.main, first_run, "td3_baseline.py", "bel.py", "bel", "--warmup-steps")):
         before = {name: open(os.path.join(run_dir, name), "rb").read() for name in ("config.json", "eval.csv")}
-        code, err = exit_lines(main, ["--resume", run_dir], capsys)
-        assert code == 2 and err == [f"{script}: error: {run_dir} is a {algo} run of {other}: resume it with "
-                                     f"python {other} --resume {run_dir}"]
+        for argv in (["--resume", run_dir], ["--resume", run_dir, flag, "5"]):
+            code, err = exit_lines(main, argv, capsys)
+            assert code == 2 and err == [f"{script}: error: {run_dir} is a {algo} run of {other}: resume it with "
+                                         f"python {other} --resume {run_dir}"], err
         assert before == {name: open(os.path.join(run_dir, name), "rb").read() for name in before}
 
 
@@ -1616,16 +1619,20 @@ def test_help_shows_every_default(script):
         assert "(default: 256,256)" in sections["--hidden"]
 
 
-def test_same_seed_same_run(first_run, tmp_path, monkeypatch):
-    """Same seed, same CPU, one thread: the second run's evaluation returns are identical, also when
-    its diagnostics measure BRP's divergence on another number of held-out states (they have their
-    own random stream, so what is logged changes no run)."""
-    monkeypatch.setattr(bel, "HELDOUT_STATES", 300)
-    again = tiny_run(tmp_path)
+def test_same_seed_same_run(first_run, tmp_path):
+    """Same seed, same CPU, one thread: a second run, in another process, gives identical evaluation
+    returns, also when its diagnostics measure BRP's divergence on another number of held-out states
+    (they have their own random stream, so what is logged changes no run)."""
+    code = f"import bel; bel.HELDOUT_STATES = 300; bel.main({TINY + ['--run-dir', str(tmp_path / 'again')]!r})"
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=HERE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    other = tiny_run(tmp_path / "other", "--seed", "1")  # meanwhile, on the other core
+    err = proc.communicate(timeout=300)[1]
+    assert proc.returncode == 0, err[-2000:]
+    again = tmp_path / "again"
     assert [r["return_mean"] for r in read_eval(again)] == [r["return_mean"] for r in read_eval(first_run)]
     heldout = [[r["brp_divergence_heldout"] for r in read_rows(d, "population.csv")] for d in (again, first_run)]
     assert heldout[0] != heldout[1]
-    other = tiny_run(tmp_path, "--seed", "1")
     assert [r["return_mean"] for r in read_eval(other)] != [r["return_mean"] for r in read_eval(first_run)]
 
 
@@ -1799,21 +1806,34 @@ def read_rows(run_dir, name, drop=TIMING):
         return [{k: v for k, v in r.items() if k not in drop} for r in csv.DictReader(f)]
 
 
-def test_resume_after_kill_equals_the_run_in_one_go(tmp_path):
+def kill_at(argv, line_start, script="bel.py"):
+    """Starts `script` and kills it with SIGKILL when a line starting with line_start appears (each
+    progress line follows that iteration's checkpoint). A thread watches its output, so that the
+    uninterrupted run can go on the other core meanwhile: join() the thread returned to wait for the kill."""
+    proc = subprocess.Popen([sys.executable, script, *argv], cwd=HERE, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+
+    def watch():
+        for line in proc.stdout:
+            if line.startswith(line_start):
+                proc.kill()
+                break
+        proc.wait()
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    return watcher
+
+
+def test_resume_after_kill_equals_the_run_in_one_go(tmp_path, capsys):
     """kill -9 between checkpoints, then --resume: eval.csv, population.csv, generations.csv and the
     center equal those of the uninterrupted run (timing columns aside); rows written after the
     checkpoint are replaced. The buffer (700 rows) has wrapped before the kill: the final buffers'
     rows, size and ptr are the same too."""
     tiny = ["--total-steps", "2400", "--buffer-size", "700"]
+    killed = kill_at(TINY + tiny + ["--out", str(tmp_path / "killed")], "steps 1200/")
     whole = tiny_run(tmp_path / "whole", *tiny)
-    argv = TINY + tiny + ["--out", str(tmp_path / "killed")]
-    proc = subprocess.Popen([sys.executable, "bel.py", *argv], cwd=HERE, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
-    for line in proc.stdout:  # each progress line follows that iteration's checkpoint
-        if line.startswith("steps 1200/"):
-            proc.kill()
-            break
-    proc.wait()
+    killed.join()
     run_dir = str(tmp_path / "killed" / os.listdir(tmp_path / "killed")[0])
     assert int(read_rows(run_dir, "eval.csv")[-1]["steps"]) < 2400
     buffer = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["buffer"]
@@ -1824,10 +1844,9 @@ def test_resume_after_kill_equals_the_run_in_one_go(tmp_path):
         f.write("99,0,0.1,0.1,0.1,0.1,123.0\n")
     with open(os.path.join(run_dir, "generations.csv"), "a") as f:
         f.write("99,99999,1,1,1,0\n")
-    resumed = subprocess.run([sys.executable, "bel.py", "--resume", run_dir], cwd=HERE, capture_output=True,
-                             text=True, timeout=300)
-    assert resumed.returncode == 0, resumed.stderr
-    assert "resuming at 1200 env steps" in resumed.stdout
+    capsys.readouterr()
+    bel.main(["--resume", run_dir])
+    assert "resuming at 1200 env steps" in capsys.readouterr().out
     assert "resumed_with" not in load_center(run_dir)[1]  # the same code on the same machine
     for name in ("eval.csv", "population.csv", "generations.csv"):
         assert read_rows(run_dir, name) == read_rows(whole, name)
@@ -2168,7 +2187,7 @@ def test_the_loop_hands_each_component_the_right_values(tmp_path, monkeypatch):
     assert buffer["size"] == 400 + len(rolled) and torch.equal(buffer["data"][400:], rolled)
 
 
-def test_the_loop_where_episodes_end_early(tmp_path, monkeypatch):
+def test_the_loop_where_episodes_end_early(tmp_path, monkeypatch, capsys):
     """Hopper's episodes end early and unevenly (mostly under 60 steps, the limit is 200), so an
     iteration no longer ends a generation. Checked against the traced roll-outs: each iteration
     trains lambda x the mean length of the last roll-outs (first the warm-up's completed episodes);
@@ -2186,17 +2205,10 @@ def test_the_loop_where_episodes_end_early(tmp_path, monkeypatch):
     marks = [m for m in range(every, total + 1, every) if m > 400] + [total]  # the warm-up's evaluation at 400
     evals = [400] + sorted({min(s for s in ended if s >= m) for m in marks})
     tells = [at // n - 1 for at in trace.brp_at]  # iterations after which BRP ran
-    kill_at = next((s for s in evals[1:-1] if ended.index(s) not in tells), None)  # a checkpoint inside a generation
-    assert kill_at is not None, (evals, tells)
+    kill_step = next((s for s in evals[1:-1] if ended.index(s) not in tells), None)  # a checkpoint inside a generation
+    assert kill_step is not None, (evals, tells)
 
-    argv = TINY + hopper + ["--out", str(tmp_path / "killed")]
-    proc = subprocess.Popen([sys.executable, "bel.py", *argv], cwd=HERE, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
-    for line in proc.stdout:  # each progress line follows that iteration's checkpoint
-        if line.startswith(f"steps {kill_at}/"):
-            proc.kill()
-            break
-    proc.wait()
+    kill_at(TINY + hopper + ["--out", str(tmp_path / "killed")], f"steps {kill_step}/").join()
     run_dir = str(tmp_path / "killed" / os.listdir(tmp_path / "killed")[0])
     state = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
     assert state["generation"]["since_tell"] > 0  # inside a generation
@@ -2227,10 +2239,9 @@ def test_the_loop_where_episodes_end_early(tmp_path, monkeypatch):
         hand = [eq7_numpy(actor, trace.brp_centers[j - 1], trace.brp_states[j]) for actor, _, _ in trace.iterations(n)[k]]
         assert [float(x) for x in logged] == pytest.approx(hand, rel=1e-5)
 
-    resumed = subprocess.run([sys.executable, "bel.py", "--resume", run_dir], cwd=HERE, capture_output=True,
-                             text=True, timeout=300)
-    assert resumed.returncode == 0, resumed.stderr
-    assert f"resuming at {kill_at} env steps" in resumed.stdout
+    capsys.readouterr()
+    bel.main(["--resume", run_dir])
+    assert f"resuming at {kill_step} env steps" in capsys.readouterr().out
     for name in ("eval.csv", "population.csv", "generations.csv"):
         assert read_rows(run_dir, name) == read_rows(whole, name)
     a, _ = load_center(whole)
@@ -2740,22 +2751,13 @@ TD3_TINY = ["--env", "HalfCheetah-v4", "--hidden", "8,8", "--batch-size", "8", "
             "--eval-every", "200", "--eval-episodes", "1", "--max-episode-steps", "100", "--threads", "1"]
 
 
-def kill_at(argv, line_start, script):
-    """Starts `script` and kills it with SIGKILL when a line starting with line_start appears."""
-    proc = subprocess.Popen([sys.executable, script, *argv], cwd=HERE, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, text=True)
-    for line in proc.stdout:
-        if line.startswith(line_start):
-            proc.kill()
-            break
-    proc.wait()
-
-
 def test_td3_baseline_resume_after_kill_equals_the_run_in_one_go(tmp_path):
     """td3_baseline.py --resume: killed with kill -9 after a checkpoint, it ends with the eval.csv
     and center of the run done in one go (its checkpoints come at the episode ends after evaluations)."""
+    killed = kill_at(TD3_TINY + ["--total-steps", "1200", "--run-dir", str(tmp_path / "killed")], "steps 800/",
+                     "td3_baseline.py")
     whole = td3_baseline.main(TD3_TINY + ["--total-steps", "1200", "--out", str(tmp_path / "whole")])
-    kill_at(TD3_TINY + ["--total-steps", "1200", "--run-dir", str(tmp_path / "killed")], "steps 800/", "td3_baseline.py")
+    killed.join()
     run_dir = str(tmp_path / "killed")
     assert int(read_rows(run_dir, "eval.csv")[-1]["steps"]) < 1200
     assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["counters"]["env_steps"] in (600, 800)
@@ -2777,7 +2779,7 @@ def sweep_cmd(out, *extra, algos="bel,td3", seeds="0-1"):
             "--out", str(out), "--parallel", "2", *run, *extra]
 
 
-def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path):
+def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path, capsys):
     """Two algos x two seeds with the local executor: one finished run folder per job at a stable
     path, the run options where each script takes them, results.md by plot.py; a second call trains nothing."""
     out = tmp_path / "sweep"
@@ -2794,31 +2796,36 @@ def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path):
     table = (out / "results.md").read_text()
     assert "| HalfCheetah-v4 | bel | 0-1 | 600 |" in table and "| HalfCheetah-v4 | td3 | 0-1 | 600 |" in table
     stamps = {name: os.path.getmtime(out / name / "eval.csv") for name in names}
-    again = subprocess.run(sweep_cmd(out), cwd=HERE, capture_output=True, text=True, timeout=600)
-    assert again.returncode == 0 and "4 done, 0 to run" in again.stdout
+    import sweep
+    sweep.main(sweep_cmd(out)[2:])
+    assert "4 done, 0 to run" in capsys.readouterr().out
     assert stamps == {name: os.path.getmtime(out / name / "eval.csv") for name in names}
 
 
-def test_sweep_resumes_a_job_killed_mid_run(tmp_path):
+def test_sweep_resumes_a_job_killed_mid_run(tmp_path, capsys):
     """kill -9 of the sweep and its job mid-run; the same command again resumes the run from its
     checkpoint and ends with the eval.csv returns of an uninterrupted run."""
     import sweep
-    longer = ["--total-steps", "1400"]
-    out = tmp_path / "killed"
-    job = next(sweep.jobs(sweep.parse_args(sweep_cmd(out, *longer, algos="bel", seeds="0")[2:])))
+    cmd = sweep_cmd(tmp_path / "killed", "--total-steps", "1400", algos="bel", seeds="0")
+    run_dir = tmp_path / "killed" / "HalfCheetah-v4__bel__seed0"
+    proc = subprocess.Popen(cmd, cwd=HERE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+
+    def kill_after_two_evaluations():  # watched from a thread: the uninterrupted run goes on the other core meanwhile
+        deadline = time.time() + 300
+        while time.time() < deadline and not (os.path.exists(run_dir / "checkpoint.pt") and len(read_eval(run_dir)) >= 2):
+            time.sleep(0.2)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+    killer = threading.Thread(target=kill_after_two_evaluations, daemon=True)
+    killer.start()
+    job = next(sweep.jobs(sweep.parse_args(cmd[2:])))
     whole = bel.train(bel.parse_args(job.argv + ["--run-dir", str(tmp_path / "whole")]))  # the same run, in one go
-    run_dir = out / "HalfCheetah-v4__bel__seed0"
-    proc = subprocess.Popen(sweep_cmd(out, *longer, algos="bel", seeds="0"), cwd=HERE, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 300
-    while time.time() < deadline and not (os.path.exists(run_dir / "checkpoint.pt") and len(read_eval(run_dir)) >= 2):
-        time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    killer.join()
     assert int(read_eval(run_dir)[-1]["steps"]) < 1400
-    again = subprocess.run(sweep_cmd(out, *longer, algos="bel", seeds="0"), cwd=HERE, capture_output=True,
-                           text=True, timeout=600)
-    assert again.returncode == 0 and "0 done, 1 to run" in again.stdout, again.stdout + again.stderr[-2000:]
+    capsys.readouterr()
+    sweep.main(cmd[2:])
+    assert "0 done, 1 to run" in capsys.readouterr().out
     assert [r["return_mean"] for r in read_eval(run_dir)] == [r["return_mean"] for r in read_eval(whole)]
 
 
@@ -2832,13 +2839,15 @@ def test_sweep_starts_afresh_a_job_killed_before_its_first_checkpoint(tmp_path):
     kill = ("import os, signal, plumbing, sweep; "
             "plumbing.Run.save_checkpoint = lambda *a: os.kill(os.getpid(), signal.SIGKILL); "
             f"sweep.Job({job.script!r}, {job.argv!r}, {job.run_dir!r})()")
-    proc = subprocess.run([sys.executable, "-c", kill], cwd=HERE, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    proc = subprocess.Popen([sys.executable, "-c", kill], cwd=HERE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    fresh = bel.train(bel.parse_args(job.argv + ["--run-dir", str(tmp_path / "fresh")]))  # meanwhile, on the other core
+    err = proc.communicate(timeout=120)[1]
+    assert proc.returncode == -signal.SIGKILL, err[-2000:]
     assert os.path.exists(os.path.join(job.run_dir, "config.json"))
     assert not os.path.exists(os.path.join(job.run_dir, "checkpoint.pt")) and sweep.status(job.run_dir) == "new"
     job()
     assert sweep.status(job.run_dir) == "done"
-    fresh = bel.train(bel.parse_args(job.argv + ["--run-dir", str(tmp_path / "fresh")]))
     for name in ("eval.csv", "population.csv"):
         assert read_rows(job.run_dir, name) == read_rows(fresh, name)
 
@@ -2889,14 +2898,15 @@ def test_an_ablations_own_flag_wins_over_a_run_option():
         "HalfCheetah-v4__bel-no-brp__seed0": (0.5, 0.0)}
 
 
-def test_sweep_with_a_failed_job_exits_1_naming_it(tmp_path):
+def test_sweep_with_a_failed_job_exits_1_naming_it(tmp_path, capsys):
     """A job that stops at a NaN (--lr 1e30): the sweep names it and exits 1."""
-    out = tmp_path / "sweep"
-    proc = subprocess.run(sweep_cmd(out, "--lr", "1e30", algos="bel", seeds="0"), cwd=HERE, capture_output=True,
-                          text=True, timeout=600)
-    assert proc.returncode == 1, proc.stdout + proc.stderr[-2000:]
-    assert "HalfCheetah-v4__bel__seed0: failed" in proc.stdout
-    assert "1 of 1 runs failed (HalfCheetah-v4__bel__seed0)" in proc.stderr.strip().splitlines()[-1]
+    import sweep
+    with pytest.raises(SystemExit) as exit_info:
+        sweep.main(sweep_cmd(tmp_path / "sweep", "--lr", "1e30", algos="bel", seeds="0")[2:])
+    printed = capsys.readouterr()
+    assert exit_info.value.code == 1, printed.out + printed.err[-2000:]
+    assert "HalfCheetah-v4__bel__seed0: failed" in printed.out
+    assert "1 of 1 runs failed (HalfCheetah-v4__bel__seed0)" in printed.err.strip().splitlines()[-1]
 
 
 def test_sweep_submits_to_slurm_with_its_flags(tmp_path):
@@ -3003,7 +3013,7 @@ def test_same_seed_twice_with_matmul_bf16_gives_the_same_run(bf16_run, first_run
 def test_config_records_the_matmul_and_the_cpus_bf16_units(bf16_run, first_run):
     """config.json has matmul, cpu_bf16 (amx_bf16, avx512_bf16 or an ARM CPU's bf16 in /proc/cpuinfo)
     and bf16_in_effect (whether a bf16 product differs from fp32's here); where the CPU has no bf16
-    units, a bf16 run says in one line that it is no faster here."""
+    units, a bf16 run says in one line that it is slower than fp32 here."""
     flags = set(open("/proc/cpuinfo").read().split()) if os.path.exists("/proc/cpuinfo") else set()
     run_dir, _, _, err = bf16_run
     assert json.load(open(os.path.join(run_dir, "config.json")))["matmul"] == "bf16"
@@ -3014,7 +3024,7 @@ def test_config_records_the_matmul_and_the_cpus_bf16_units(bf16_run, first_run):
         rounded = torch.equal((a @ b).float(), torch.full((64, 64), 64.0))
     assert rounded and cfg["bf16_in_effect"] is True  # autocast rounds on every CPU, with bf16 units or not
     notes = [line for line in err.splitlines() if "--matmul bf16" in line]
-    assert len(notes) == (0 if cfg["cpu_bf16"] else 1) and all("no faster" in line for line in notes)
+    assert len(notes) == (0 if cfg["cpu_bf16"] else 1) and all("slower than fp32" in line for line in notes)
 
 
 def test_resume_keeps_the_runs_matmul(checkpointed_runs, bf16_run, tmp_path, capsys):
@@ -3168,7 +3178,7 @@ def test_cuda_run_resumes_and_plays_on_the_cpu(tmp_path):
     """--device cuda end to end: eq. 8 through several generations, a kill -9 after a checkpoint
     and --resume to the end, then --play of its center.pt on the CPU."""
     run_dir = str(tmp_path / "run")
-    kill_at(TINY + ["--device", "cuda", "--total-steps", "2000", "--run-dir", run_dir], "steps 1200/", "bel.py")
+    kill_at(TINY + ["--device", "cuda", "--total-steps", "2000", "--run-dir", run_dir], "steps 1200/").join()
     assert int(read_eval(run_dir)[-1]["steps"]) < 2000
     bel.main(["--resume", run_dir])
     rows = read_eval(run_dir)
@@ -3251,7 +3261,7 @@ def test_cuda_td3_baseline_end_to_end(tmp_path):
     """td3_baseline.py --device cuda: a run with evaluations, a kill -9 and --resume to the end."""
     run_dir = str(tmp_path / "run")
     kill_at(TD3_TINY + ["--device", "cuda", "--total-steps", "1200", "--run-dir", run_dir], "steps 800/",
-            "td3_baseline.py")
+            "td3_baseline.py").join()
     assert int(read_eval(run_dir)[-1]["steps"]) < 1200
     td3_baseline.main(["--resume", run_dir])
     rows = read_eval(run_dir)
