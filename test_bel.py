@@ -2782,6 +2782,7 @@ def sweep_cmd(out, *extra, algos="bel,td3", seeds="0-1"):
 def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path, capsys):
     """Two algos x two seeds with the local executor: one finished run folder per job at a stable
     path, the run options where each script takes them, results.md by plot.py; a second call trains nothing."""
+    import sweep
     out = tmp_path / "sweep"
     proc = subprocess.run(sweep_cmd(out), cwd=HERE, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -2796,7 +2797,6 @@ def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path, capsys):
     table = (out / "results.md").read_text()
     assert "| HalfCheetah-v4 | bel | 0-1 | 600 |" in table and "| HalfCheetah-v4 | td3 | 0-1 | 600 |" in table
     stamps = {name: os.path.getmtime(out / name / "eval.csv") for name in names}
-    import sweep
     sweep.main(sweep_cmd(out)[2:])
     assert "4 done, 0 to run" in capsys.readouterr().out
     assert stamps == {name: os.path.getmtime(out / name / "eval.csv") for name in names}
