@@ -921,15 +921,14 @@ def test_brp_offspring_and_stratified_targets(n, max_delta, seed):
 
 
 def test_brp_offspring_have_independent_directions(monkeypatch):
-    """Algorithm 1 line 4: each offspring draws its own z. Rescaled by Sens and its scale r,
-    theta_i - theta is z_i (eq. 6): two offspring's z are uncorrelated, and two offspring at one
-    same target differ."""
+    """Algorithm 1 line 4: each offspring draws its own z. Divided by eq. 6's per-parameter scale
+    (1 / (0.1 N Sens + 1) by default), theta_i - theta is r_i z_i: two offspring's z are
+    uncorrelated, and two offspring at one same target differ."""
     center = td3_actor(45, hidden=(32, 32))
     states = torch.randn(64, 17, generator=torch.Generator().manual_seed(0))
-    sens = brp.sensitivity(center, states)
-    live = sens > 0
+    scale = 1 / (0.1 * len(states) * brute_force_sensitivity(center, states).float() + 1)
     offspring, _ = brp.brp(center, states, 4, 0.3, generator=torch.Generator().manual_seed(1))
-    z = [((flat(c) - flat(center)) * sens)[live] for c in offspring]
+    z = [(flat(c) - flat(center)) / scale for c in offspring]
     z = [v / v.std() for v in z]  # r_i is a positive scale
     for i in range(4):
         for j in range(i):
@@ -2065,12 +2064,12 @@ class LoopTrace:
     """Spies on what bel.train hands from one component to the next, recording each value as it
     passes: the noisy roll-outs (actor, return, transitions), the actor loss and step count given
     to TD3.train, the center BRP perturbs and the children it returns, the actors set on the
-    learner, the BTT targets drawn and the actors evaluated, and BRP's states and when it ran. Each
-    spy calls the real function."""
+    learner, the BTT targets drawn and the actors evaluated, and BRP's states, Sens, step and when
+    it ran. Each spy calls the real function."""
 
     def __init__(self, monkeypatch):
         self.rollouts, self.trains, self.brp_centers, self.btt_targets, self.evaluated = [], [], [], [], []
-        self.children, self.actors_set, self.brp_states, self.brp_at = [], [], [], []
+        self.children, self.actors_set, self.brp_states, self.brp_at, self.brp_sens, self.brp_steps = [], [], [], [], [], []
         real_rollout, real_train, real_brp, real_set = bel.rollout, td3.TD3.train, bel.brp, td3.TD3.set_actors
         real_targets, real_evaluate = bel.stratified_targets, plumbing.evaluate
 
@@ -2088,6 +2087,8 @@ class LoopTrace:
             self.brp_centers.append(copy.deepcopy(center))
             self.brp_states.append(states.clone())
             self.brp_at.append(len(self.rollouts))  # after this many roll-outs
+            self.brp_sens.append(k.get("sens"))
+            self.brp_steps.append(k.get("step"))
             children, targets = real_brp(center, states, *a, **k)
             self.children.append([flat(c) for c in children])
             return children, targets
@@ -2142,8 +2143,9 @@ def hand_eq8(q1, pi, obs, center, targets, sigma, alpha):
 def test_the_loop_hands_each_component_the_right_values(tmp_path, monkeypatch):
     """Figure 1 as the loop runs it, checked against hand computations of what passed through:
     each generation's center is the rank-weighted sum (weights written here) of the very offspring
-    rolled out in that generation, ranked by their own returns; BRP perturbs that center and it is
-    the one evaluated and saved; BRP's offspring are the learners' new actors; once a center
+    rolled out in that generation, ranked by their own returns; BRP perturbs that center, with
+    --brp-step and eq. 5's Sens of that center on BRP's own states, and it is the one evaluated and
+    saved; BRP's offspring are the learners' new actors; once a center
     exists, the actor loss given to TD3.train is eq. 8 toward that center with the BTT targets
     drawn at its tell; before, eq. 4 (no loss given); every iteration trains lambda x the mean
     length of the last roll-outs; every offspring explores from its own env state with its own
@@ -2151,14 +2153,17 @@ def test_the_loop_hands_each_component_the_right_values(tmp_path, monkeypatch):
     trace = LoopTrace(monkeypatch)
     n, sigma, alpha = 3, 0.1, 1.0
     run_dir = tiny_run(tmp_path, "--n-offspring", str(n), "--total-steps", "2200", "--sigma", str(sigma),
-                       "--alpha", str(alpha))
+                       "--alpha", str(alpha), "--brp-step", "floor")
     iterations = trace.iterations(n)
+    assert trace.brp_steps == ["floor"] * 3
     assert len(iterations) == 3 and len(trace.trains) == 3 and len(trace.brp_centers) == 3
     assert len(trace.evaluated) == 4  # after the warm-up, then after each iteration
     g = torch.Generator().manual_seed(0)
     for k, episodes in enumerate(iterations):
         center, theta = hand_recombination(episodes)
         torch.testing.assert_close(flat(trace.brp_centers[k]).double(), theta, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(trace.brp_sens[k].double(), brute_force_sensitivity(center, trace.brp_states[k]),
+                                   rtol=1e-4, atol=1e-6)
         torch.testing.assert_close(trace.evaluated[k + 1].double(), theta, rtol=1e-6, atol=1e-6)
         assert all(torch.equal(a, c) for a, c in zip(trace.actors_set[k], trace.children[k]))
         with torch.no_grad():  # the noise added at each step, where the action was not clipped to the bounds
@@ -2379,6 +2384,46 @@ def test_td3_baseline_loop_by_hand(tmp_path, monkeypatch):
     assert any(term for term, _ in flags) and any(trunc for _, trunc in flags)
     stored = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["buffer"]["data"][:, -1]
     assert stored.tolist() == [float(term) for term, _ in flags]
+
+
+def test_bel_loop_on_bounds_not_one_by_hand(tmp_path, monkeypatch):
+    """BEL on Pendulum (bounds +-2), with terminations and time-limit truncations: exploration noise
+    of std 0.1 and the learner's target noise 0.2 clipped at 0.5, the authors' absolute values (not
+    times max_action); and the shared buffer's done flag is the env's `terminated`, 0 at a
+    truncation, row for row over the warm-up and every offspring's roll-out."""
+    made, agents, stds, flags = [], [], [], []
+    real_make, real_noisy = bel.make_env, plumbing.noisy_action
+
+    def make_env(env_id, max_episode_steps=None):
+        made.append(EverySecondEpisodeEndsAt(real_make(env_id, max_episode_steps), 35))
+        if len(made) != 2:  # the warm-up env, then the evaluation env (its steps never enter the buffer), then the offspring's
+            made[-1].flags = flags  # one list: the steps in the order they happened
+        return made[-1]
+
+    def make_agent(*a, **k):
+        agents.append(td3.TD3(*a, **k))
+        return agents[-1]
+
+    def noisy_action(action, std, space, generator):
+        stds.append(std)
+        return real_noisy(action, std, space, generator)
+
+    monkeypatch.setattr(bel, "make_env", make_env)
+    monkeypatch.setattr(bel, "TD3", make_agent)
+    monkeypatch.setattr(plumbing, "noisy_action", noisy_action)
+    # Warm-up 35 + 50 + 15 steps, then iterations of two 35-step and two 50-step episodes: 340 in all, no wrap-around.
+    run_dir = bel.train(bel.parse_args(["--env", "Pendulum-v1", "--max-episode-steps", "50", "--n-offspring", "2",
+                                        "--warmup-steps", "100", "--total-steps", "340", "--eval-every", "340",
+                                        "--eval-episodes", "1", "--hidden", "8,8", "--batch-size", "8", "--threads", "1",
+                                        "--out", str(tmp_path)]))
+    assert len(made) == 4 and len(made[1].flags) > 0
+    assert len(stds) == 240 and all(float(s) == pytest.approx(0.1) for s in stds)
+    agent, = agents
+    assert float(agent.policy_noise) == pytest.approx(0.2) and float(agent.noise_clip) == pytest.approx(0.5)
+    assert any(term for term, _ in flags) and any(trunc for _, trunc in flags)
+    buffer = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["buffer"]
+    assert buffer["size"] == len(flags) == 340
+    assert buffer["data"][:340, -1].tolist() == [float(term) for term, _ in flags]
 
 
 def test_td3_baseline_incomplete_checkpoint_is_one_line_and_exit_2(td3_run, tmp_path, capsys):
