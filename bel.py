@@ -64,7 +64,8 @@ def build_parser():
     p.add_argument("--tau", type=float, default=0.005, help="polyak rate of the target networks")
     add_noise_args(p, "in action units, as the authors' (not scaled by the action range)")
     p.add_argument("--buffer-size", type=int, default=1_000_000, help="replay buffer of all offspring together")
-    p.add_argument("--brp-states", type=int, default=256, help="buffer states on which BRP measures divergence")
+    p.add_argument("--brp-states", type=int, default=256, help="buffer states on which BRP measures divergence "
+                   "(the authors' code draws one minibatch: --batch-size states)")
     p.add_argument("--max-episode-steps", type=int, default=None, help="override the env's time limit (smoke tests)")
     p.add_argument("--threads", type=int, default=None, help="torch threads; all cores if not given")
     p.add_argument("--device", choices=["cpu", "cuda"], default="cpu",
