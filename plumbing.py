@@ -99,6 +99,8 @@ def resume_args(build_parser, argv):
         return build_parser().parse_args(argv)
     given = {a.split("=")[0] for a in argv if a.startswith("--")}
     cfg = load_config(args.resume)
+    if not isinstance(cfg, dict):
+        raise UsageError(f"{args.resume}/config.json is not a run's config (a JSON object); the run cannot be resumed")
     made_by = "td3_baseline.py" if cfg.get("algo") == "td3" else "bel.py"
     if build_parser().prog != made_by:
         raise UsageError(f"{args.resume} is a {cfg.get('algo', 'bel')} run of {made_by}: resume it with "
@@ -109,10 +111,40 @@ def resume_args(build_parser, argv):
                          "drop --matmul (a run in the other precision is a new run)")
     if given - RESUME_OPTIONS:
         raise UsageError(f"--resume takes its settings from RUN_DIR/config.json; drop {', '.join(sorted(given - RESUME_OPTIONS))}")
-    keep = {"resume": args.resume, "threads": args.threads if "--threads" in given else cfg.get("threads_used", cfg.get("threads"))}
-    args = build_parser().parse_args([])
-    vars(args).update({k: v for k, v in cfg.items() if k in vars(args)}, **keep)
-    args.hidden = tuple(args.hidden)
+    threads = args.threads if "--threads" in given else cfg.get("threads_used", cfg.get("threads"))
+    if threads is not None and type(threads) is not int:
+        raise UsageError(f"{args.resume}/config.json records {threads!r} threads; give --threads N")
+    return settings_of(build_parser, cfg, args.resume, threads)
+
+
+# Options added after runs had been made, and the value those runs took: their config.json lacks them.
+BEFORE_OPTION = {"matmul": "fp32", "device": "cpu"}
+
+
+def settings_of(build_parser, cfg, run_dir, threads):
+    """The script's args from a run's config.json, through the script's own parser, so that a
+    hand-edited value meets argparse's checks; a setting config.json lacks is an error, not the
+    parser's default (a run made by other code may have meant another)."""
+    p, argv = build_parser(), []
+    for k, default in vars(p.parse_args([])).items():
+        if k in ("resume", "run_dir", "threads"):
+            continue
+        if k not in cfg and k not in BEFORE_OPTION:
+            raise UsageError(f"{run_dir}/config.json has no {k}: the run was made by other code (its commit is "
+                             "config.json's git); resume it with that code")
+        v, flag = cfg.get(k, BEFORE_OPTION.get(k)), "--" + k.replace("_", "-")
+        if isinstance(default, bool):  # a switch
+            if not isinstance(v, bool):
+                raise UsageError(f"{run_dir}/config.json: {k} is {v!r}, not true or false; the run cannot be resumed")
+            argv += [flag] * v
+        elif v is not None:
+            argv.append(f"{flag}={','.join(map(str, v)) if isinstance(v, list) else v}")
+    try:
+        args = p.parse_args(argv)
+    except UsageError as e:
+        raise UsageError(f"{run_dir}/config.json holds a setting {p.prog} does not take ({e}); the run cannot be "
+                         "resumed") from None
+    args.resume, args.run_dir, args.threads = run_dir, None, threads
     return args
 
 

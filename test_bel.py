@@ -1920,6 +1920,26 @@ def test_bad_checkpoint_is_one_line_and_exit_2(checkpointed_runs, damage, messag
     assert code == 2 and len(err) == 1 and message in err[0]
 
 
+@pytest.mark.parametrize("edit, message", [
+    (lambda cfg: [1, 2], "is not a run's config (a JSON object)"),
+    (lambda cfg: {**cfg, "n_offspring": "two"}, "argument --n-offspring: invalid int value: 'two'"),
+    (lambda cfg: {k: v for k, v in cfg.items() if k != "lr"}, "config.json has no lr"),
+    (lambda cfg: {k: v for k, v in cfg.items() if k != "brp_step"}, "config.json has no brp_step"),
+    (lambda cfg: {**cfg, "ensemble": "no"}, "ensemble is 'no', not true or false"),
+    (lambda cfg: {**cfg, "threads_used": "2"}, "records '2' threads"),
+])
+def test_bad_config_on_resume_is_one_line_and_exit_2(checkpointed_runs, edit, message, tmp_path, capsys):
+    """A hand-edited config.json: not an object, a value of the wrong type, a setting it lacks (never
+    the parser's default: a run without brp_step took eq. 6 literally): one clear line, exit code 2."""
+    run_dir = str(tmp_path / "run")
+    shutil.copytree(checkpointed_runs[0], run_dir)
+    path = os.path.join(run_dir, "config.json")
+    cfg = json.load(open(path))
+    json.dump(edit(cfg), open(path, "w"))
+    code, err = exit_lines(bel.main, ["--resume", run_dir], capsys)
+    assert code == 2 and len(err) == 1 and message in err[0], err
+
+
 def test_resume_refuses_other_settings(checkpointed_runs, capsys):
     code, err = exit_lines(bel.main, ["--resume", checkpointed_runs[0], "--alpha", "0"], capsys)
     assert code == 2 and len(err) == 1 and "--alpha" in err[0]
