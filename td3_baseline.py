@@ -14,7 +14,7 @@ import time
 
 import torch
 
-from plumbing import (Run, UsageError, add_matmul_arg, add_noise_args, add_run_dir_args, check_args, cli, env_rng,
+from plumbing import (Run, RunError, UsageError, add_matmul_arg, add_noise_args, add_run_dir_args, check_args, cli, env_rng,
                       make_env, noisy_action, parser, positive_ints, quiet_known_warnings, random_action, resume_args,
                       set_threads, stream_seeds, warn_if_nothing_trains)
 from td3 import TD3, ReplayBuffer
@@ -101,6 +101,12 @@ def train(args):
                 run.update_time += time.perf_counter() - t0
                 run.updates = agent.n_updates
             if run.eval_due():
+                # A NaN stops the run here, before it reaches eval.csv or a checkpoint: the last good one stays.
+                bad = [name for name, net in (("actor", agent.actor), ("critic", agent.critic))
+                       if not all(torch.isfinite(p).all() for p in net.parameters())]
+                if bad:
+                    raise RunError(f"at {run.env_steps} env steps the {' and '.join(bad)} parameters are not finite; "
+                                   "stopped, the last good checkpoint stays (try a smaller --lr)")
                 run.evaluate(eval_env, agent.get_actor(0))
                 run.line(f"eval {run.last_eval:.1f} | ")
                 checkpoint_due = True

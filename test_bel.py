@@ -2012,6 +2012,23 @@ def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
     assert all(torch.isfinite(v).all() for v in ckpt["learner"]["critic"].values())
 
 
+def test_td3_baseline_stops_at_a_nan_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
+    """The TD3 baseline with an exploding learning rate: at the next evaluation the run stops, exit
+    code 1 and one line, before a NaN return reaches eval.csv; the checkpoint of the evaluation
+    before stays intact."""
+    code, err = exit_lines(td3_baseline.main, ["--env", "Pendulum-v1", "--max-episode-steps", "50", "--start-steps", "100",
+                                               "--total-steps", "300", "--eval-every", "100", "--eval-episodes", "1",
+                                               "--hidden", "8,8", "--batch-size", "8", "--threads", "1", "--lr", "1e30",
+                                               "--out", str(tmp_path)], capsys)
+    assert code == 1 and len(err) == 1 and "at 200 env steps" in err[0] and "not finite" in err[0], err
+    run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
+    assert [r["steps"] for r in read_eval(run_dir)] == ["100"]
+    assert all(math.isfinite(float(r["return_mean"])) for r in read_eval(run_dir))
+    ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+    assert ckpt["counters"]["env_steps"] == 100
+    assert all(torch.isfinite(v).all() for v in ckpt["learner"]["critic"].values())
+
+
 @pytest.mark.parametrize("cause", ["unreachable target", "non-finite center"])
 def test_brp_that_cannot_go_on_is_one_line_and_exit_1(cause, tmp_path, capsys, monkeypatch):
     """perturb's RuntimeError in a run: a BRP target beyond any divergence HalfCheetah's bounds
