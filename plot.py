@@ -23,6 +23,28 @@ def read_csv(path):
         return list(csv.DictReader(f))
 
 
+# The columns plot.py reads from each of a run's CSVs, and the type each holds (population.csv's may be
+# empty: generation 0 has no targets).
+COLUMNS = {"eval.csv": {"steps": int, "generation": int, "wall_time": float, "return_mean": float},
+           "population.csv": {"generation": int, "brp_target": float, "brp_divergence": float, "btt_target": float,
+                              "trained_divergence": float},
+           "generations.csv": {"generation": int, "env_steps": int}}
+
+
+def read_run_csv(path):
+    """A run's CSV, each column plot.py reads there checked: present, and a number."""
+    name, rows = os.path.basename(path), read_csv(path)
+    may_be_empty = name == "population.csv"
+    for i, row in enumerate(rows, start=2):
+        for column, kind in COLUMNS[name].items():
+            value = row.get(column)
+            try:
+                (may_be_empty and value == "") or kind(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"{name} line {i}: {column} is {value!r}") from None
+    return rows
+
+
 def label(cfg):
     """The algorithm, with the Figure 3 ablation it runs, if any, BRP's step where it is not the
     default, and bf16 for --matmul bf16: 'bel', 'bel (no BRP)', 'bel (literal eq. 6)', 'td3 (bf16)', ...
@@ -61,13 +83,18 @@ def load_run(path, until=None):
     """A run folder as a dict: env, algo, seed, eval grid steps and returns, population rows. With
     `until`, the run as it stood at that many env steps: its evaluations up to that grid step, and
     the generations finished by then; the final center.pt is then not the run's, so it is left out."""
+    pop_path, gen_path = os.path.join(path, "population.csv"), os.path.join(path, "generations.csv")
     try:
         with open(os.path.join(path, "config.json")) as f:
             cfg = json.load(f)
-        rows = read_csv(os.path.join(path, "eval.csv"))
+        missing = [k for k in ("env", "seed", "eval_every") if k not in cfg] if isinstance(cfg, dict) else ["a JSON object"]
+        if missing:
+            raise ValueError(f"config.json has no {', '.join(missing)}")
+        rows = read_run_csv(os.path.join(path, "eval.csv"))
+        population = read_run_csv(pop_path) if os.path.exists(pop_path) else []
+        generations = read_run_csv(gen_path) if os.path.exists(gen_path) else []
     except (OSError, ValueError) as e:
-        raise SystemExit(f"plot.py: error: {path} is not a complete run folder ({e})")
-    pop_path, gen_path = os.path.join(path, "population.csv"), os.path.join(path, "generations.csv")
+        raise SystemExit(f"plot.py: error: {path} is not a complete run folder ({e}); copy it again from its run")
     # Evaluations happen when a multiple of eval_every is crossed, and at the end: label each by that
     # multiple, and the last by --total-steps, which need not be one.
     every, total = cfg["eval_every"], cfg.get("total_steps")
@@ -76,8 +103,6 @@ def load_run(path, until=None):
         steps = int(row["steps"])
         return total if total is not None and steps >= total else steps // every * every
 
-    population = read_csv(pop_path) if os.path.exists(pop_path) else []
-    generations = read_csv(gen_path) if os.path.exists(gen_path) else []
     cut = until is not None and rows and grid(rows[-1]) > until
     if cut:
         rows = [r for r in rows if grid(r) <= until]
@@ -242,9 +267,15 @@ def main(argv=None):
     p.add_argument("--until", type=int, default=None, metavar="ENV_STEPS",
                    help="read the runs as they stood at this many env steps (their evaluations up to that grid "
                         "step): runs of different lengths compared at one budget")
+
+    def usage_error(message):  # one line, as every script here
+        print(f"plot.py: error: {message}", file=sys.stderr)
+        sys.exit(2)
+
+    p.error = lambda message: usage_error(f"{message} (see python plot.py --help)")
     args = p.parse_args(argv)
     if args.until is not None and args.until <= 0:
-        p.error(f"--until must be a positive number of env steps, got {args.until}")
+        usage_error(f"--until must be a positive number of env steps, got {args.until}")
     runs = []
     for run in (load_run(path, args.until) for path in args.runs):
         if len(run["returns"]):
@@ -252,7 +283,7 @@ def main(argv=None):
         else:  # a run still before its first evaluation
             print(f"plot.py: {run['path']} has no evaluation yet; left out", file=sys.stderr)
     if not runs:
-        p.error("none of the runs has an evaluation yet")
+        usage_error("none of the runs has an evaluation yet")
     groups = group_runs(runs)
     text = table(groups)
     try:

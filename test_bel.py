@@ -2602,10 +2602,35 @@ def test_plot_leaves_out_a_run_before_its_first_evaluation(first_run, tmp_path, 
     rows = [r for r in out.out.splitlines() if r.startswith("| HalfCheetah-v4")]
     assert len(rows) == 1 and f"{float(read_eval(first_run)[-1]['return_mean']):.1f} ± 0.0" in rows[0]
     code, err = exit_lines(plot.main, [str(young), "--out", str(tmp_path / "out")], capsys)
-    assert code == 2 and err[-1].endswith("none of the runs has an evaluation yet")
+    assert code == 2 and err[-1] == "plot.py: error: none of the runs has an evaluation yet"
     (tmp_path / "file").write_text("")
     code, err = exit_lines(plot.main, [first_run, "--out", str(tmp_path / "file" / "sub")], capsys)
     assert code == "plot.py: error: cannot write " + str(tmp_path / "file" / "sub") + "/results.md (Not a directory); give another --out"
+
+
+@pytest.mark.parametrize("name, damage, message", [
+    ("eval.csv", lambda text: "noise\nmore noise\n", "eval.csv line 2: steps is None"),
+    ("eval.csv", lambda text: text.rstrip("\n").rsplit(",", 2)[0] + ",xyz,0.1\n", "return_mean is 'xyz'"),
+    ("eval.csv", lambda text: text[:-20], "eval.csv line"),
+    ("population.csv", lambda text: "noise\nmore noise\n", "population.csv line 2: generation is None"),
+    ("config.json", lambda text: json.dumps({k: v for k, v in json.loads(text).items() if k != "eval_every"}),
+     "config.json has no eval_every"),
+    ("config.json", lambda text: "[1, 2]", "config.json has no a JSON object"),
+])
+def test_plot_of_a_damaged_run_folder_is_one_line(first_run, name, damage, message, tmp_path, capsys):
+    """A run folder whose files do not read as a run's (noise, a cell that is not a number, a cut-off
+    last line, a config.json without what plot.py reads): one line naming the folder, before any file is
+    written; a bad option: one line and exit 2."""
+    import plot
+    run = tmp_path / "run"
+    shutil.copytree(first_run, run)
+    (run / name).write_text(damage((run / name).read_text()))
+    code, err = exit_lines(plot.main, [str(run), "--out", str(tmp_path / "out")], capsys)
+    assert code.startswith(f"plot.py: error: {run} is not a complete run folder (") and message in code, code
+    assert not os.path.exists(tmp_path / "out")
+    for argv in (["--until", "abc", first_run], ["--bogus", first_run], []):
+        code, err = exit_lines(plot.main, argv, capsys)
+        assert code == 2 and len(err) == 1 and err[0].startswith("plot.py: error: "), err
 
 
 def test_plot_refuses_to_average_runs_of_other_settings(checkpointed_runs, tmp_path, capsys):
