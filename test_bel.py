@@ -1536,14 +1536,17 @@ def test_exploration_noise_is_in_action_units():
     env = plumbing.make_env("Pendulum-v1", 30)
     env.reset(seed=0)
     actor = td3_actor(2, 3, 1, (8,), low=-2.0, high=2.0)
+    with torch.no_grad():  # an actor near its upper bound, so that some noisy actions need the clip
+        actor.net[0][-1].bias.fill_(4.0)
     gen = torch.Generator().manual_seed(3)
     g = torch.Generator().set_state(gen.get_state())
     z = torch.stack([torch.randn(1, generator=g) for _ in range(30)])  # one draw per step, as in a roll-out
     _, length, rows = plumbing.rollout(env, actor, 0.1, gen)
     obs, action = rows[:, :3], rows[:, 3:4]
     with torch.no_grad():
-        expected = torch.clamp(actor(obs) + 0.1 * z, -2.0, 2.0)
-    assert length == 30
+        raw = actor(obs) + 0.1 * z
+    expected = torch.clamp(raw, -2.0, 2.0)
+    assert length == 30 and (raw > 2).sum() >= 5
     torch.testing.assert_close(action, expected, rtol=0, atol=1e-6)
     assert (action - actor(obs).detach()).abs().max() < 0.6  # 0.1 z, not 0.2 z
 
@@ -1839,10 +1842,11 @@ def test_resume_after_kill_equals_the_run_in_one_go(tmp_path, capsys):
     assert buffer["size"] == 700 and buffer["ptr"] == 1200 % 700  # the checkpoint after the wrap
     with open(os.path.join(run_dir, "eval.csv"), "a") as f:  # as if killed between a row and its checkpoint
         f.write("99999,9,9,0,0,123.0,0.0\n")
-    with open(os.path.join(run_dir, "population.csv"), "a") as f:
-        f.write("99,0,0.1,0.1,0.1,0.1,123.0\n")
-    with open(os.path.join(run_dir, "generations.csv"), "a") as f:
-        f.write("99,99999,1,1,1,0\n")
+    gen = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["counters"]["generation"]
+    with open(os.path.join(run_dir, "population.csv"), "a") as f:  # the generation in progress, whose rows come at its tell
+        f.write(f"{gen},0,0.1,0.1,0.1,0.1,123.0\n")
+    with open(os.path.join(run_dir, "generations.csv"), "a") as f:  # the next one's
+        f.write(f"{gen + 1},99999,1,1,1,0\n")
     capsys.readouterr()
     bel.main(["--resume", run_dir])
     assert "resuming at 1200 env steps" in capsys.readouterr().out
@@ -2187,12 +2191,26 @@ def test_the_loop_hands_each_component_the_right_values(tmp_path, monkeypatch):
     drawn at its tell; before, eq. 4 (no loss given); every iteration trains lambda x the mean
     length of the last roll-outs; every offspring explores from its own env state with its own
     noise; and every offspring's episode lands in the shared buffer, in order."""
-    trace = LoopTrace(monkeypatch)
-    n, sigma, alpha = 3, 0.1, 1.0
+    trace, agents = LoopTrace(monkeypatch), []
+    real_td3 = bel.TD3
+    monkeypatch.setattr(bel, "TD3", lambda *a, **k: agents.append(real_td3(*a, **k)) or agents[-1])
+    n, sigma, alpha, btt_max, expl = 3, 0.2, 0.5, 0.6, 0.15  # none of them the default: each must reach its component
     run_dir = tiny_run(tmp_path, "--n-offspring", str(n), "--total-steps", "2200", "--sigma", str(sigma),
-                       "--alpha", str(alpha), "--brp-step", "floor")
+                       "--alpha", str(alpha), "--brp-step", "floor", "--btt-max-delta", str(btt_max), "--expl-noise",
+                       str(expl), "--policy-noise", "0.3", "--noise-clip", "0.4", "--gamma", "0.9", "--tau", "0.05")
     iterations = trace.iterations(n)
-    assert trace.brp_steps == ["floor"] * 3
+    assert trace.brp_steps == ["floor"] * 3 and all(len(s) == 64 for s in trace.brp_states)  # TINY's --brp-states
+    agent, = agents
+    assert (agent.gamma, agent.tau) == (0.9, 0.05)
+    assert float(agent.policy_noise) == pytest.approx(0.3) and float(agent.noise_clip) == pytest.approx(0.4)
+    for targets in trace.btt_targets:
+        check_stratified(targets, n, btt_max)
+    seeds = plumbing.stream_seeds(0, n)  # offspring i's exploration stream is word 2i: its first episode replayed
+    for i, (actor, _, rows) in enumerate(iterations[0]):
+        gen = torch.Generator().manual_seed(seeds[2 * i])
+        z = torch.stack([torch.randn(6, generator=gen) for _ in range(len(rows))])
+        with torch.no_grad():
+            torch.testing.assert_close(rows[:, 17:23], torch.clamp(actor(rows[:, :17]) + expl * z, -1, 1), rtol=0, atol=1e-6)
     assert len(iterations) == 3 and len(trace.trains) == 3 and len(trace.brp_centers) == 3
     assert len(trace.evaluated) == 4  # after the warm-up, then after each iteration
     g = torch.Generator().manual_seed(0)
