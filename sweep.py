@@ -10,7 +10,8 @@ own flag wins over the same run option (bel-no-btt keeps --alpha 0 beside --alph
 
 Each job's folder is OUT/<env>__<algo>__seed<seed> (no timestamp). Calling the same command again
 skips the finished runs, resumes the others from their checkpoints and starts afresh those killed
-before their first checkpoint; a SLURM job that is
+before their first checkpoint; a folder that holds a run of other settings stops it, with one line,
+before any job starts. A SLURM job that is
 preempted or reaches its time limit requeues itself and resumes (submitit's checkpointing). With
 the local executor the sweep waits for its jobs, then runs plot.py: OUT/results.md and the PNGs,
 and exits 1 if a job failed. With SLURM it submits and returns; call it again once the jobs are
@@ -25,7 +26,8 @@ import shutil
 import sys
 import time
 
-from plumbing import RunError, UsageError, cli, lock_run_dir, make_env, parser, quiet_known_warnings
+from plumbing import (RunError, UsageError, cli, load_config, lock_run_dir, make_env, parser, quiet_known_warnings,
+                      settings_of)
 
 ALGOS = {"bel": ("bel", []), "td3-ensemble": ("bel", ["--ensemble"]), "td3": ("td3_baseline", []),
          "bel-no-brp": ("bel", ["--brp-max-delta", "0"]), "bel-no-btt": ("bel", ["--alpha", "0"]),
@@ -108,6 +110,9 @@ def parse_args(argv=None):
             raise UsageError(f"no script of this grid takes {' '.join(group)} ({', '.join(s + '.py' for s in scripts)})")
         for s in takers:
             args.options[s] += group
+    for job in jobs(args):
+        if status(job.run_dir) != "new":
+            check_settings(job)
     # Each new run's own checks (ranges, --device) before any job starts; with SLURM each job makes them where
     # it runs. Their warnings are printed once, not once per run.
     if args.cluster == "local":
@@ -121,6 +126,19 @@ def parse_args(argv=None):
         for line in dict.fromkeys(warnings.getvalue().splitlines()):
             print(line, file=sys.stderr, flush=True)
     return args
+
+
+def check_settings(job):
+    """A folder that holds a run, finished or to resume, must hold this job's: the same settings (the
+    thread count aside), or the grid would count or continue another run as its own."""
+    module = importlib.import_module(job.script)
+    asked = vars(module.build_parser().parse_args(job.argv))
+    held = vars(settings_of(module.build_parser, load_config(job.run_dir), job.run_dir, None))
+    differ = [k for k in asked if k not in ("out", "run_dir", "resume", "threads") and asked[k] != held[k]]
+    if differ:
+        flag = lambda k, v: f"--{k.replace('_', '-')} {','.join(map(str, v)) if isinstance(v, tuple) else v}"  # noqa: E731
+        raise UsageError(f"{job.run_dir} holds a run with {', '.join(flag(k, held[k]) for k in differ)}, where this grid "
+                         f"gives {', '.join(flag(k, asked[k]) for k in differ)}: give another --out, or the run's settings")
 
 
 class Job:
@@ -195,11 +213,14 @@ def executor(args):
 
 
 def sweep(args):
+    try:
+        os.makedirs(args.out, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"cannot make the sweep's folder --out {args.out} ({e.strerror}); give another --out") from None
     todo = [job for job in jobs(args) if status(job.run_dir) != "done"]
     total = len(args.envs) * len(args.algos) * len(args.seeds)
     print(f"sweep of {total} runs in {args.out}: {total - len(todo)} done, {len(todo)} to run ({args.cluster})",
           flush=True)
-    os.makedirs(args.out, exist_ok=True)
     ex = executor(args)
     if args.cluster == "slurm":
         submitted = ex.submit_array(todo) if todo else []

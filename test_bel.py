@@ -2906,7 +2906,8 @@ def sweep_cmd(out, *extra, algos="bel,td3", seeds="0-1"):
 
 def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path, capsys):
     """Two algos x two seeds with the local executor: one finished run folder per job at a stable
-    path, the run options where each script takes them, results.md by plot.py; a second call trains nothing."""
+    path, the run options where each script takes them, results.md by plot.py; a second call trains
+    nothing; one with other settings, or an --out that cannot be a folder, is one line."""
     import sweep
     out = tmp_path / "sweep"
     proc = subprocess.run(sweep_cmd(out), cwd=HERE, capture_output=True, text=True, timeout=600)
@@ -2922,9 +2923,18 @@ def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path, capsys):
     table = (out / "results.md").read_text()
     assert "| HalfCheetah-v4 | bel | 0-1 | 600 |" in table and "| HalfCheetah-v4 | td3 | 0-1 | 600 |" in table
     stamps = {name: os.path.getmtime(out / name / "eval.csv") for name in names}
-    sweep.main(sweep_cmd(out)[2:])
+    sweep.main(sweep_cmd(out, "--threads", "2")[2:])  # another thread count is the same runs
     assert "4 done, 0 to run" in capsys.readouterr().out
     assert stamps == {name: os.path.getmtime(out / name / "eval.csv") for name in names}
+    # Other settings over the same folders: one line naming the first folder and the setting, before any job.
+    code, err = exit_lines(sweep.main, sweep_cmd(out, "--lr", "5e-4", "--hidden", "16,16")[2:], capsys)
+    assert code == 2 and err == [f"sweep.py: error: {out}/HalfCheetah-v4__bel__seed0 holds a run with --hidden 8,8, "
+                                 "--lr 0.001, where this grid gives --hidden 16,16, --lr 0.0005: give another --out, "
+                                 "or the run's settings"], err
+    (tmp_path / "file").write_text("")
+    code, err = exit_lines(sweep.main, sweep_cmd(tmp_path / "file")[2:], capsys)
+    assert code == 2 and err == [f"sweep.py: error: cannot make the sweep's folder --out {tmp_path / 'file'} (File exists); "
+                                 "give another --out"], err
 
 
 def test_sweep_resumes_a_job_killed_mid_run(tmp_path, capsys):
