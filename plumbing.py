@@ -43,7 +43,7 @@ class RunError(Exception):
 
 
 def cli(script, fn, *args):
-    """Runs fn(*args); bad input, a failed run and a second Ctrl-C end as one line and an exit code."""
+    """Runs fn(*args); bad input, a failed run, memory run out and a second Ctrl-C end as one line and an exit code."""
     try:
         return fn(*args)
     except UsageError as e:
@@ -51,6 +51,12 @@ def cli(script, fn, *args):
         sys.exit(2)
     except RunError as e:
         print(f"{script}: error: {e}", file=sys.stderr)
+        sys.exit(1)
+    except (MemoryError, RuntimeError) as e:  # torch's CPU allocator raises a RuntimeError
+        if isinstance(e, RuntimeError) and "can't allocate memory" not in str(e):
+            raise
+        print(f"{script}: error: out of memory; give smaller sizes (--hidden, --batch-size, --n-offspring, "
+              "--buffer-size, a shorter --seeds range)", file=sys.stderr)
         sys.exit(1)
     except KeyboardInterrupt:
         print(f"{script}: interrupted; every file written so far is complete (resume from its last checkpoint, "

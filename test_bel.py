@@ -2004,6 +2004,21 @@ def test_a_filesystem_without_locks_warns_and_goes_on(tmp_path, capsys, monkeypa
     assert sweep.status(str(run_dir)) == "done"
 
 
+def test_memory_run_out_is_one_line_and_exit_1(capsys):
+    """torch's and numpy's allocations beyond any machine (4 PB, 8 PB): one line naming the sizes to lower,
+    exit code 1; any other RuntimeError is not taken for one."""
+    for allocate in (lambda: torch.empty(10 ** 15), lambda: np.empty(10 ** 15)):
+        code, err = exit_lines(lambda argv: plumbing.cli("bel.py", allocate), [], capsys)
+        assert code == 1 and err == ["bel.py: error: out of memory; give smaller sizes (--hidden, --batch-size, "
+                                     "--n-offspring, --buffer-size, a shorter --seeds range)"], err
+
+    def fails():
+        raise RuntimeError("another error")
+
+    with pytest.raises(RuntimeError, match="another error"):
+        plumbing.cli("bel.py", fails)
+
+
 def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
     """An exploding learning rate makes a loss infinite or NaN: the run stops naming generation and
     offspring, exit code 1, and the checkpoint written at the first evaluation is intact."""
