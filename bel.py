@@ -334,7 +334,8 @@ def play(args):
     try:
         actor.load_state_dict(torch.load(path, map_location="cpu"))
     except Exception as e:
-        raise UsageError(f"cannot load the center policy {path} ({type(e).__name__}: {e})") from None
+        raise UsageError(f"cannot load the center policy {path} ({type(e).__name__}); copy center.pt again from its "
+                         "run") from None
     env.reset(seed=args.seed)
     frames = [] if args.video else None
     if args.video:

@@ -334,7 +334,8 @@ def saved_center(run_dir):
         actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
         actor.load_state_dict(torch.load(path, map_location="cpu"))
     except Exception as e:
-        raise plumbing.UsageError(f"cannot load a center from {run_dir} ({type(e).__name__}: {e})") from None
+        raise plumbing.UsageError(f"cannot load a center from {run_dir} ({type(e).__name__}); copy its center.pt again "
+                                  "from its run") from None
     return cfg, actor
 
 

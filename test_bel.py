@@ -2004,6 +2004,20 @@ def test_a_filesystem_without_locks_warns_and_goes_on(tmp_path, capsys, monkeypa
     assert sweep.status(str(run_dir)) == "done"
 
 
+@pytest.mark.parametrize("content", [b"not a checkpoint", bytes(range(256)) * 4])
+def test_a_damaged_center_is_one_line_for_play_and_bench(first_run, content, tmp_path, capsys):
+    """center.pt as text or as noise: bel.py --play and bench.py --brp say so in one line, exit code 2
+    (torch's own message, which advises weights_only=False, is not passed on)."""
+    import bench
+    run_dir = tmp_path / "run"
+    shutil.copytree(first_run, run_dir)
+    (run_dir / "center.pt").write_bytes(content)
+    for main, argv, start in [(bel.main, ["--play", str(run_dir), "--episodes", "1"], "bel.py: error: cannot load the center"),
+                              (bench.main, ["--brp", str(run_dir)], "bench.py: error: cannot load a center")]:
+        code, err = exit_lines(main, argv, capsys)
+        assert code == 2 and len(err) == 1 and err[0].startswith(start) and "again from its run" in err[0], err
+
+
 def test_memory_run_out_is_one_line_and_exit_1(capsys):
     """torch's and numpy's allocations beyond any machine (4 PB, 8 PB): one line naming the sizes to lower,
     exit code 1; any other RuntimeError is not taken for one."""
