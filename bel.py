@@ -79,8 +79,15 @@ def build_parser():
     return p
 
 
+PLAY_OPTIONS = {"--play", "--episodes", "--video", "--video-steps", "--seed"}  # --seed: the episodes' starts
+
+
 def parse_args(argv=None):
-    args = resume_args(build_parser, sys.argv[1:] if argv is None else list(argv))
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = resume_args(build_parser, argv)
+    extra = sorted({a.split("=")[0] for a in argv if a.startswith("--")} - PLAY_OPTIONS) if args.play else []
+    if extra:
+        raise UsageError(f"--play takes its settings from RUN_DIR/config.json; drop {', '.join(extra)}")
     check_args(args, at_least_1=("n_offspring", "total_steps", "warmup_steps", "eval_every", "eval_episodes",
                                  "batch_size", "buffer_size", "brp_states", "episodes", "video_steps"),
                non_negative=("seed", "brp_max_delta", "btt_max_delta", "alpha", "expl_noise", "policy_noise", "noise_clip"),

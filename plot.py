@@ -274,6 +274,9 @@ def main(argv=None):
 
     p.error = lambda message: usage_error(f"{message} (see python plot.py --help)")
     args = p.parse_args(argv)
+    twice = [path for k, path in enumerate(args.runs) if os.path.realpath(path) in map(os.path.realpath, args.runs[:k])]
+    if twice:
+        usage_error(f"{twice[0]} is given twice: each run counts once")
     if args.until is not None and args.until <= 0:
         usage_error(f"--until must be a positive number of env steps, got {args.until}")
     runs = []

@@ -13,6 +13,7 @@ import collections
 import csv
 import fcntl
 import json
+import math
 import os
 import platform
 import shutil
@@ -194,12 +195,12 @@ def check_args(args, at_least_1=(), non_negative=(), positive=(), optional_at_le
     for name in at_least_1 + tuple(k for k in optional_at_least_1 if getattr(args, k) is not None):
         if getattr(args, name) < 1:
             raise UsageError(f"{flag(name)} must be at least 1, got {getattr(args, name)}")
-    for name in non_negative:
-        if not getattr(args, name) >= 0:
-            raise UsageError(f"{flag(name)} must be >= 0, got {getattr(args, name)}")
+    for name in non_negative:  # NaN fails each comparison; inf is no setting either
+        if not 0 <= getattr(args, name) < math.inf:
+            raise UsageError(f"{flag(name)} must be a finite number >= 0, got {getattr(args, name)}")
     for name in positive:
-        if not getattr(args, name) > 0:
-            raise UsageError(f"{flag(name)} must be > 0, got {getattr(args, name)}")
+        if not 0 < getattr(args, name) < math.inf:
+            raise UsageError(f"{flag(name)} must be a finite number > 0, got {getattr(args, name)}")
     for name in unit_interval:
         if not 0 <= getattr(args, name) <= 1:
             raise UsageError(f"{flag(name)} must be in [0, 1], got {getattr(args, name)}")

@@ -1663,10 +1663,15 @@ def test_set_threads_flushes_subnormals_on_every_thread(setup, flushed):
     (["--sigma", "-0.1"], "--sigma"),
     (["--hidden", "256,abc"], "--hidden"),
     (["--threads", "0"], "--threads"),
-    (["--seed", "-1"], "--seed must be >= 0"),
+    (["--seed", "-1"], "--seed must be a finite number >= 0"),
     (["--env", "nosuchmodule:Bar-v0"], "cannot make env 'nosuchmodule:Bar-v0': No module named 'nosuchmodule'"),
     (["--tau", "1.5"], "--tau must be in [0, 1], got 1.5"),
     (["--gamma", "-0.5"], "--gamma must be in [0, 1], got -0.5"),
+    (["--sigma", "inf"], "--sigma must be a finite number > 0, got inf"),
+    (["--lr", "nan"], "--lr must be a finite number > 0, got nan"),
+    (["--alpha", "inf"], "--alpha must be a finite number >= 0, got inf"),
+    (["--brp-max-delta", "inf"], "--brp-max-delta must be a finite number >= 0, got inf"),
+    (["--lr", "5", "--play", "runs/x"], "--play takes its settings from RUN_DIR/config.json; drop --lr"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     """Bad input: one line on stderr that names the problem, exit code 2, no run folder."""
@@ -1678,7 +1683,7 @@ def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
 
 def test_td3_baseline_negative_seed_is_one_line_and_exit_2(tmp_path, capsys):
     code, err = exit_lines(td3_baseline.main, ["--seed", "-1", "--out", str(tmp_path)], capsys)
-    assert code == 2 and err == ["td3_baseline.py: error: --seed must be >= 0, got -1"]
+    assert code == 2 and err == ["td3_baseline.py: error: --seed must be a finite number >= 0, got -1"]
     assert not os.listdir(tmp_path)
 
 
@@ -2667,7 +2672,7 @@ def test_plot_leaves_out_a_run_before_its_first_evaluation(first_run, tmp_path, 
 def test_plot_of_a_damaged_run_folder_is_one_line(first_run, name, damage, message, tmp_path, capsys):
     """A run folder whose files do not read as a run's (noise, a cell that is not a number, a cut-off
     last line, a config.json without what plot.py reads): one line naming the folder, before any file is
-    written; a bad option: one line and exit 2."""
+    written; a bad option or one run folder given twice: one line and exit 2."""
     import plot
     run = tmp_path / "run"
     shutil.copytree(first_run, run)
@@ -2675,7 +2680,7 @@ def test_plot_of_a_damaged_run_folder_is_one_line(first_run, name, damage, messa
     code, err = exit_lines(plot.main, [str(run), "--out", str(tmp_path / "out")], capsys)
     assert code.startswith(f"plot.py: error: {run} is not a complete run folder (") and message in code, code
     assert not os.path.exists(tmp_path / "out")
-    for argv in (["--until", "abc", first_run], ["--bogus", first_run], []):
+    for argv in (["--until", "abc", first_run], ["--bogus", first_run], [], [first_run, first_run + "/"]):
         code, err = exit_lines(plot.main, argv, capsys)
         assert code == 2 and len(err) == 1 and err[0].startswith("plot.py: error: "), err
 
