@@ -34,12 +34,14 @@ COLUMNS = {"eval.csv": {"steps": int, "generation": int, "wall_time": float, "re
 def read_run_csv(path):
     """A run's CSV, each column plot.py reads there checked: present, and a number."""
     name, rows = os.path.basename(path), read_csv(path)
-    may_be_empty = name == "population.csv"
     for i, row in enumerate(rows, start=2):
-        for column, kind in COLUMNS[name].items():
+        if None in row or None in row.values():
+            raise ValueError(f"{name} line {i} has {'more' if None in row else 'fewer'} fields than its header")
+        checks = {**COLUMNS[name], **{k: float for k in row if k.startswith("center_max_w")}}
+        for column, kind in checks.items():
             value = row.get(column)
             try:
-                (may_be_empty and value == "") or kind(value)
+                (name == "population.csv" and column != "generation" and value == "") or kind(value)
             except (TypeError, ValueError):
                 raise ValueError(f"{name} line {i}: {column} is {value!r}") from None
     return rows
@@ -87,7 +89,10 @@ def load_run(path, until=None):
     try:
         with open(os.path.join(path, "config.json")) as f:
             cfg = json.load(f)
-        missing = [k for k in ("env", "seed", "eval_every") if k not in cfg] if isinstance(cfg, dict) else ["a JSON object"]
+        if not isinstance(cfg, dict):
+            raise ValueError("config.json is not a JSON object")
+        needed = ("env", "seed", "eval_every") + (("alpha", "brp_max_delta", "recombine") if cfg.get("algo", "bel") == "bel" else ())
+        missing = [k for k in needed if k not in cfg]
         if missing:
             raise ValueError(f"config.json has no {', '.join(missing)}")
         rows = read_run_csv(os.path.join(path, "eval.csv"))
@@ -279,7 +284,7 @@ def main(argv=None):
         usage_error(f"{twice[0]} is given twice: each run counts once")
     if args.until is not None and args.until <= 0:
         usage_error(f"--until must be a positive number of env steps, got {args.until}")
-    runs = []
+    runs, weights_only = [], [load_run(path) for path in args.weights_also]  # all read before any file is written
     for run in (load_run(path, args.until) for path in args.runs):
         if len(run["returns"]):
             runs.append(run)
@@ -306,7 +311,7 @@ def main(argv=None):
         sys.exit(1)
     plot_curves(plt, groups, os.path.join(args.out, "learning_curves.png"))
     drew = plot_diversity(plt, [r for r in runs if r["algo"].startswith("bel")], os.path.join(args.out, "diversity.png"))
-    weights = plot_center_weights(plt, runs + [load_run(path) for path in args.weights_also],
+    weights = plot_center_weights(plt, runs + weights_only,
                                   os.path.join(args.out, "center_weights.png"))
     print(f"wrote {args.out}/results.md, learning_curves.png" + (", diversity.png" if drew else "")
           + (", center_weights.png" if weights else ""))

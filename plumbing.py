@@ -56,8 +56,8 @@ def cli(script, fn, *args):
     except (MemoryError, RuntimeError) as e:  # torch's CPU allocator raises a RuntimeError
         if isinstance(e, RuntimeError) and "can't allocate memory" not in str(e):
             raise
-        print(f"{script}: error: out of memory; give smaller sizes (--hidden, --batch-size, --n-offspring, "
-              "--buffer-size, a shorter --seeds range)", file=sys.stderr)
+        print(f"{script}: error: out of memory; give smaller sizes (networks, batch, population, buffer or grid)",
+              file=sys.stderr)
         sys.exit(1)
     except KeyboardInterrupt:
         print(f"{script}: interrupted; every file written so far is complete (resume from its last checkpoint, "
@@ -107,7 +107,7 @@ def resume_args(build_parser, argv):
     given = {a.split("=")[0] for a in argv if a.startswith("--")}
     cfg = load_config(args.resume)
     if not isinstance(cfg, dict):
-        raise UsageError(f"{args.resume}/config.json is not a run's config (a JSON object); the run cannot be resumed")
+        raise UsageError(f"{args.resume}/config.json is not a run's config (a JSON object)")
     made_by = "td3_baseline.py" if cfg.get("algo") == "td3" else "bel.py"
     if build_parser().prog != made_by:
         raise UsageError(f"{args.resume} is a {cfg.get('algo', 'bel')} run of {made_by}: resume it with "
@@ -125,7 +125,7 @@ def resume_args(build_parser, argv):
 
 
 # Options added after runs had been made, and the value those runs took: their config.json lacks them.
-BEFORE_OPTION = {"matmul": "fp32", "device": "cpu"}
+BEFORE_OPTION = {"matmul": "fp32", "device": "cpu", "brp_step": "literal"}
 
 
 def settings_of(build_parser, cfg, run_dir, threads):
@@ -133,6 +133,8 @@ def settings_of(build_parser, cfg, run_dir, threads):
     hand-edited value meets argparse's checks; a setting config.json lacks is an error, not the
     parser's default (a run made by other code may have meant another)."""
     p, argv = build_parser(), []
+    if not isinstance(cfg, dict):
+        raise UsageError(f"{run_dir}/config.json is not a run's config (a JSON object)")
     for k, default in vars(p.parse_args([])).items():
         if k in ("resume", "run_dir", "threads"):
             continue
@@ -144,6 +146,8 @@ def settings_of(build_parser, cfg, run_dir, threads):
             if not isinstance(v, bool):
                 raise UsageError(f"{run_dir}/config.json: {k} is {v!r}, not true or false; the run cannot be resumed")
             argv += [flag] * v
+        elif v is None and default is not None:
+            raise UsageError(f"{run_dir}/config.json: {k} is null; the run cannot be resumed")
         elif v is not None:
             argv.append(f"{flag}={','.join(map(str, v)) if isinstance(v, list) else v}")
     try:

@@ -128,15 +128,22 @@ def parse_args(argv=None):
     return args
 
 
+RUN_NEUTRAL = ("out", "run_dir", "resume", "threads", "play", "episodes", "video", "video_steps")  # same run either way
+
+
 def check_settings(job):
     """A folder that holds a run, finished or to resume, must hold this job's: the same settings (the
     thread count aside), or the grid would count or continue another run as its own."""
     module = importlib.import_module(job.script)
     asked = vars(module.build_parser().parse_args(job.argv))
     held = vars(settings_of(module.build_parser, load_config(job.run_dir), job.run_dir, None))
-    differ = [k for k in asked if k not in ("out", "run_dir", "resume", "threads") and asked[k] != held[k]]
+    no_brp = held.get("ensemble") or held.get("brp_max_delta") == 0  # BRP's step is no setting of such a run
+    differ = [k for k in asked if k not in RUN_NEUTRAL and asked[k] != held[k] and not (k == "brp_step" and no_brp)]
     if differ:
-        flag = lambda k, v: f"--{k.replace('_', '-')} {','.join(map(str, v)) if isinstance(v, tuple) else v}"  # noqa: E731
+        def flag(k, v):
+            name = "--" + k.replace("_", "-")
+            return (name if v else f"no {name}") if isinstance(v, bool) else \
+                f"{name} {','.join(map(str, v)) if isinstance(v, tuple) else v}"
         raise UsageError(f"{job.run_dir} holds a run with {', '.join(flag(k, held[k]) for k in differ)}, where this grid "
                          f"gives {', '.join(flag(k, asked[k]) for k in differ)}: give another --out, or the run's settings")
 
@@ -181,7 +188,7 @@ def status(run_dir):
             rows = list(csv.DictReader(f))
         if rows and int(rows[-1]["steps"]) >= total:
             return "done"
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError, TypeError):
         pass
     return "resume" if os.path.exists(os.path.join(run_dir, "checkpoint.pt")) else "new"
 

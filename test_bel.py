@@ -1933,13 +1933,14 @@ def test_bad_checkpoint_is_one_line_and_exit_2(checkpointed_runs, damage, messag
     (lambda cfg: [1, 2], "is not a run's config (a JSON object)"),
     (lambda cfg: {**cfg, "n_offspring": "two"}, "argument --n-offspring: invalid int value: 'two'"),
     (lambda cfg: {k: v for k, v in cfg.items() if k != "lr"}, "config.json has no lr"),
-    (lambda cfg: {k: v for k, v in cfg.items() if k != "brp_step"}, "config.json has no brp_step"),
+    (lambda cfg: {k: v for k, v in cfg.items() if k != "env"}, "config.json has no env"),
+    (lambda cfg: {**cfg, "lr": None}, "config.json: lr is null"),
     (lambda cfg: {**cfg, "ensemble": "no"}, "ensemble is 'no', not true or false"),
     (lambda cfg: {**cfg, "threads_used": "2"}, "records '2' threads"),
 ])
 def test_bad_config_on_resume_is_one_line_and_exit_2(checkpointed_runs, edit, message, tmp_path, capsys):
     """A hand-edited config.json: not an object, a value of the wrong type, a setting it lacks (never
-    the parser's default: a run without brp_step took eq. 6 literally): one clear line, exit code 2."""
+    the parser's default: the run may have meant another): one clear line, exit code 2."""
     run_dir = str(tmp_path / "run")
     shutil.copytree(checkpointed_runs[0], run_dir)
     path = os.path.join(run_dir, "config.json")
@@ -2028,8 +2029,8 @@ def test_memory_run_out_is_one_line_and_exit_1(capsys):
     exit code 1; any other RuntimeError is not taken for one."""
     for allocate in (lambda: torch.empty(10 ** 15), lambda: np.empty(10 ** 15)):
         code, err = exit_lines(lambda argv: plumbing.cli("bel.py", allocate), [], capsys)
-        assert code == 1 and err == ["bel.py: error: out of memory; give smaller sizes (--hidden, --batch-size, "
-                                     "--n-offspring, --buffer-size, a shorter --seeds range)"], err
+        assert code == 1 and err == ["bel.py: error: out of memory; give smaller sizes (networks, batch, population, "
+                                     "buffer or grid)"], err
 
     def fails():
         raise RuntimeError("another error")
@@ -2660,6 +2661,13 @@ def test_plot_leaves_out_a_run_before_its_first_evaluation(first_run, tmp_path, 
     assert code == "plot.py: error: cannot write " + str(tmp_path / "file" / "sub") + "/results.md (Not a directory); give another --out"
 
 
+def last_cell(text, k, value):
+    """A CSV's text with the k-th field of its last row replaced."""
+    lines = text.splitlines()
+    cells = lines[-1].split(",")
+    return "\n".join(lines[:-1] + [",".join(cells[:k] + [value] + cells[k + 1:])]) + "\n"
+
+
 @pytest.mark.parametrize("name, damage, message", [
     ("eval.csv", lambda text: "noise\nmore noise\n", "eval.csv line 2: steps is None"),
     ("eval.csv", lambda text: text.rstrip("\n").rsplit(",", 2)[0] + ",xyz,0.1\n", "return_mean is 'xyz'"),
@@ -2667,7 +2675,11 @@ def test_plot_leaves_out_a_run_before_its_first_evaluation(first_run, tmp_path, 
     ("population.csv", lambda text: "noise\nmore noise\n", "population.csv line 2: generation is None"),
     ("config.json", lambda text: json.dumps({k: v for k, v in json.loads(text).items() if k != "eval_every"}),
      "config.json has no eval_every"),
-    ("config.json", lambda text: "[1, 2]", "config.json has no a JSON object"),
+    ("config.json", lambda text: "[1, 2]", "config.json is not a JSON object"),
+    ("config.json", lambda text: json.dumps({k: v for k, v in json.loads(text).items() if k != "alpha"}),
+     "config.json has no alpha"),
+    ("eval.csv", lambda text: text.rstrip("\n").rsplit(",", 1)[0] + "\n", "eval.csv line 5 has fewer fields"),
+    ("generations.csv", lambda text: last_cell(text, 2, "oops"), "generations.csv line 4: center_max_w1 is 'oops'"),
 ])
 def test_plot_of_a_damaged_run_folder_is_one_line(first_run, name, damage, message, tmp_path, capsys):
     """A run folder whose files do not read as a run's (noise, a cell that is not a number, a cut-off
@@ -2965,6 +2977,10 @@ def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path, capsys):
     assert code == 2 and err == [f"sweep.py: error: {out}/HalfCheetah-v4__bel__seed0 holds a run with --hidden 8,8, "
                                  "--lr 0.001, where this grid gives --hidden 16,16, --lr 0.0005: give another --out, "
                                  "or the run's settings"], err
+    cfg_path = out / "HalfCheetah-v4__bel__seed0" / "config.json"  # as written before --brp-step: eq. 6 literally
+    json.dump({k: v for k, v in json.load(open(cfg_path)).items() if k != "brp_step"}, open(cfg_path, "w"))
+    code, err = exit_lines(sweep.main, sweep_cmd(out)[2:], capsys)
+    assert code == 2 and len(err) == 1 and "holds a run with --brp-step literal, where this grid gives --brp-step authors" in err[0]
     (tmp_path / "file").write_text("")
     code, err = exit_lines(sweep.main, sweep_cmd(tmp_path / "file")[2:], capsys)
     assert code == 2 and err == [f"sweep.py: error: cannot make the sweep's folder --out {tmp_path / 'file'} (File exists); "
