@@ -2987,6 +2987,27 @@ def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path, capsys):
                                  "give another --out"], err
 
 
+def test_sweep_counts_a_run_as_its_own_only_with_its_settings(first_run, tmp_path):
+    """sweep.check_settings on a folder written before --brp-step (eq. 6 literally): refused under the
+    bounded default for BEL, but not for a run without BRP (TD3-Ensemble, --brp-max-delta 0), whose
+    step is no setting; the thread count never matters."""
+    import sweep
+    run_dir = tmp_path / "run"
+    shutil.copytree(first_run, run_dir)
+    cfg = {k: v for k, v in json.load(open(run_dir / "config.json")).items() if k != "brp_step"}
+    for extra, change, refused in [([], {}, True), (["--ensemble"], {"ensemble": True}, False),
+                                   (["--brp-max-delta", "0"], {"brp_max_delta": 0.0}, False),
+                                   (["--brp-step", "literal", "--threads", "2"], {}, False)]:
+        json.dump({**cfg, **change}, open(run_dir / "config.json", "w"))
+        job = sweep.Job("bel", TINY + ["--seed", "0", *extra], str(run_dir))
+        if refused:
+            with pytest.raises(plumbing.UsageError, match="holds a run with --brp-step literal, where this grid gives "
+                                                           "--brp-step authors"):
+                sweep.check_settings(job)
+        else:
+            sweep.check_settings(job)
+
+
 def test_sweep_resumes_a_job_killed_mid_run(tmp_path, capsys):
     """kill -9 of the sweep and its job mid-run; the same command again resumes the run from its
     checkpoint and ends with the eval.csv returns of an uninterrupted run."""
