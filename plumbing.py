@@ -140,7 +140,7 @@ def settings_of(build_parser, cfg, run_dir, threads):
             continue
         if k not in cfg and k not in BEFORE_OPTION:
             raise UsageError(f"{run_dir}/config.json has no {k}: the run was made by other code (its commit is "
-                             "config.json's git); resume it with that code")
+                             "config.json's git); use that code for it")
         v, flag = cfg.get(k, BEFORE_OPTION.get(k)), "--" + k.replace("_", "-")
         if isinstance(default, bool):  # a switch
             if not isinstance(v, bool):

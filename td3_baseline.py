@@ -101,12 +101,12 @@ def train(args):
                 run.update_time += time.perf_counter() - t0
                 run.updates = agent.n_updates
             if run.eval_due():
-                # A NaN stops the run here, before it reaches eval.csv or a checkpoint: the last good one stays.
+                # A NaN stops the run here, before it reaches eval.csv or a checkpoint.
                 bad = [name for name, net in (("actor", agent.actor), ("critic", agent.critic))
                        if not all(torch.isfinite(p).all() for p in net.parameters())]
                 if bad:
                     raise RunError(f"at {run.env_steps} env steps the {' and '.join(bad)} parameters are not finite; "
-                                   "stopped, the last good checkpoint stays (try a smaller --lr)")
+                                   "stopped, its last checkpoint (if one was written) stays; try a smaller --lr")
                 run.evaluate(eval_env, agent.get_actor(0))
                 run.line(f"eval {run.last_eval:.1f} | ")
                 checkpoint_due = True
