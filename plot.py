@@ -279,7 +279,8 @@ def main(argv=None):
 
     p.error = lambda message: usage_error(f"{message} (see python plot.py --help)")
     args = p.parse_args(argv)
-    twice = [path for k, path in enumerate(args.runs) if os.path.realpath(path) in map(os.path.realpath, args.runs[:k])]
+    real = [os.path.realpath(path) for path in args.runs]
+    twice = [path for k, path in enumerate(args.runs) if real[k] in real[:k]]
     if twice:
         usage_error(f"{twice[0]} is given twice: each run counts once")
     if args.until is not None and args.until <= 0:

@@ -106,8 +106,6 @@ def resume_args(build_parser, argv):
         return build_parser().parse_args(argv)
     given = {a.split("=")[0] for a in argv if a.startswith("--")}
     cfg = load_config(args.resume)
-    if not isinstance(cfg, dict):
-        raise UsageError(f"{args.resume}/config.json is not a run's config (a JSON object)")
     made_by = "td3_baseline.py" if cfg.get("algo") == "td3" else "bel.py"
     if build_parser().prog != made_by:
         raise UsageError(f"{args.resume} is a {cfg.get('algo', 'bel')} run of {made_by}: resume it with "
@@ -133,8 +131,6 @@ def settings_of(build_parser, cfg, run_dir, threads):
     hand-edited value meets argparse's checks; a setting config.json lacks is an error, not the
     parser's default (a run made by other code may have meant another)."""
     p, argv = build_parser(), []
-    if not isinstance(cfg, dict):
-        raise UsageError(f"{run_dir}/config.json is not a run's config (a JSON object)")
     for k, default in vars(p.parse_args([])).items():
         if k in ("resume", "run_dir", "threads"):
             continue
@@ -373,9 +369,12 @@ def bf16_in_effect():
 def load_config(run_dir):
     try:
         with open(os.path.join(run_dir, "config.json")) as f:
-            return json.load(f)
+            cfg = json.load(f)
     except (OSError, ValueError) as e:
         raise UsageError(f"{run_dir} is not a run folder with a readable config.json ({e})") from None
+    if not isinstance(cfg, dict):
+        raise UsageError(f"{run_dir}/config.json is not a run's config (a JSON object)")
+    return cfg
 
 
 def make_run_dir(out, env_id, algo, seed):
