@@ -160,16 +160,20 @@ class Job:
         quiet_known_warnings()
         module = importlib.import_module(self.script)
         state = status(self.run_dir)
-        if state == "resume":
-            module.main(["--resume", self.run_dir])
-        elif state == "new":
-            if os.path.exists(self.run_dir):  # killed before its first checkpoint: nothing in it to keep
-                fd = lock_run_dir(self.run_dir)  # refused if a live run is writing it
-                if fd is not None:
-                    os.close(fd)
-                print(f"{self.run_dir} has no checkpoint: starting it afresh", flush=True)
-                shutil.rmtree(self.run_dir)
-            module.main(self.argv + ["--run-dir", self.run_dir])
+        try:
+            if state == "resume":
+                module.main(["--resume", self.run_dir])
+            elif state == "new":
+                if os.path.exists(self.run_dir):  # killed before its first checkpoint: nothing in it to keep
+                    fd = lock_run_dir(self.run_dir)  # refused if a live run is writing it
+                    if fd is not None:
+                        os.close(fd)
+                    print(f"{self.run_dir} has no checkpoint: starting it afresh", flush=True)
+                    shutil.rmtree(self.run_dir)
+                module.main(self.argv + ["--run-dir", self.run_dir])
+        except SystemExit as e:  # the script has printed its one-line error; submitit records an exception at once
+            if e.code:
+                raise RuntimeError(f"{self.script}.py exited with code {e.code}") from None
         return self.run_dir
 
     def checkpoint(self, *args, **kwargs):
@@ -248,12 +252,19 @@ def sweep(args):
                 print(f"  {os.path.basename(job.run_dir)}: {status(job.run_dir)}", flush=True)
             except Exception as e:  # the job's own one-line error is in its log
                 failed.append(os.path.basename(job.run_dir))
-                print(f"  {failed[-1]}: failed ({str(e).strip().splitlines()[-1]}); log in {s.paths.stderr}", flush=True)
+                print(f"  {failed[-1]}: failed ({job_error(s, job, e)}); log in {s.paths.stderr}", flush=True)
     plot_error = plot(args)
     problems = ([f"{len(failed)} of {total} runs failed ({', '.join(failed)}): each one's error is above and in its "
                  "log; fix it and run the same command again"] if failed else []) + ([plot_error] if plot_error else [])
     if problems:
         raise RunError("; ".join(problems))
+
+
+def job_error(submitted, job, e):
+    """A failed job's one-line error: the script's own ("bel.py: error: ..."), else the last line of its log."""
+    log = (submitted.stderr() or "").strip().splitlines()
+    own = [line for line in log if line.startswith(f"{job.script}.py: error: ")]
+    return own[-1] if own else log[-1] if log else str(e).strip().splitlines()[0]
 
 
 def plot(args):

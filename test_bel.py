@@ -18,6 +18,7 @@ import copy
 import csv
 import errno
 import functools
+import glob
 import io
 import itertools
 import json
@@ -3105,13 +3106,16 @@ def test_an_ablations_own_flag_wins_over_a_run_option():
 
 
 def test_sweep_with_a_failed_job_exits_1_naming_it(tmp_path, capsys):
-    """A job that stops at a NaN (--lr 1e30): the sweep names it and exits 1."""
+    """A job that stops at a NaN (--lr 1e30): the sweep names it with the job's own one-line error and
+    exits 1. The job ends in an exception that submitit records (its result file), so the sweep does
+    not wait for a result that never comes."""
     import sweep
     with pytest.raises(SystemExit) as exit_info:
         sweep.main(sweep_cmd(tmp_path / "sweep", "--lr", "1e30", algos="bel", seeds="0")[2:])
     printed = capsys.readouterr()
     assert exit_info.value.code == 1, printed.out + printed.err[-2000:]
-    assert "HalfCheetah-v4__bel__seed0: failed" in printed.out
+    assert "HalfCheetah-v4__bel__seed0: failed (bel.py: error: generation 0, offspring 0: " in printed.out, printed.out
+    assert len(glob.glob(str(tmp_path / "sweep" / "submitit" / "*" / "*_result.pkl"))) == 1
     assert "1 of 1 runs failed (HalfCheetah-v4__bel__seed0)" in printed.err.strip().splitlines()[-1]
 
 
