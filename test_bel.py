@@ -1393,21 +1393,50 @@ def test_delayed_reward_reset_discards_held_reward():
         delayed_env.DelayedReward(CountEnv(), 0)
 
 
-@pytest.mark.parametrize("files", [["brp.py"], ["btt.py", "brp.py"], ["recombine.py"], ["td3.py"], ["delayed_env.py"]],
-                         ids=lambda files: files[0])
-def test_each_component_copies_out_alone(files, tmp_path):
+COPIES = [["brp.py"], ["btt.py", "brp.py"], ["recombine.py"], ["td3.py"], ["delayed_env.py"]]
+
+
+@pytest.fixture(scope="module")
+def copied_out(tmp_path_factory):
+    """Each of COPIES alone in an empty folder of its own, imported from there by one fresh process
+    without PYTHONPATH, our modules dropped from sys.modules between folders: per component, the file
+    it was loaded from and which of our modules the import loaded (or the import's error)."""
+    root = tmp_path_factory.mktemp("copies")
+    cases = []
+    for files in COPIES:
+        folder = root / f"{files[0][:-3]}-alone"  # no importable name: the cwd is root
+        folder.mkdir()
+        for name in files:
+            shutil.copy(os.path.join(HERE, name), folder)
+        cases.append((str(folder), files[0][:-3]))
+    ours = sorted(f[:-3] for f in os.listdir(HERE) if f.endswith(".py"))
+    code = ("import importlib, json, sys\n"
+            f"ours, out = set({ours!r}), {{}}\n"
+            f"for folder, name in {cases!r}:\n"
+            "    sys.path.insert(0, folder)\n"
+            "    try:\n"
+            "        out[name] = [importlib.import_module(name).__file__, sorted(set(sys.modules) & ours)]\n"
+            "    except Exception as e:\n"
+            "        out[name] = [repr(e), []]\n"
+            "    for k in ours:\n"
+            "        sys.modules.pop(k, None)\n"
+            "    sys.path.remove(folder)\n"
+            "print(json.dumps(out))\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return root, json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("files", COPIES, ids=lambda files: files[0])
+def test_each_component_copies_out_alone(files, copied_out):
     """brp.py, recombine.py, td3.py and delayed_env.py import alone from an empty folder, with only
     torch, numpy and gymnasium installed; btt.py needs brp.py beside it, and nothing else of ours."""
-    import shutil
-    for name in files:
-        shutil.copy(os.path.join(HERE, name), tmp_path)
-    ours = [f[:-3] for f in os.listdir(HERE) if f.endswith(".py")]
-    code = (f"import sys, {files[0][:-3]} as m; assert m.__file__.startswith({str(tmp_path)!r}); "
-            f"print(sorted(set(sys.modules) & set({ours!r})))")
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120, env=env)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert proc.stdout.strip() == str(sorted(f[:-3] for f in files))
+    root, imported = copied_out
+    name = files[0][:-3]
+    path, loaded = imported[name]
+    assert path == str(root / f"{name}-alone" / files[0]), path
+    assert loaded == sorted(f[:-3] for f in files)
 
 
 # ==================================================================================================
