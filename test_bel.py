@@ -2390,8 +2390,9 @@ def test_the_ensemble_evaluates_its_fittest_offspring(tmp_path, monkeypatch):
 
 
 def test_distillation_is_handed_the_rolled_out_offspring_and_their_returns(tmp_path, monkeypatch):
-    """--recombine distill: eq. 9 gets the offspring rolled out in that generation, in order, with
-    the returns of their own roll-outs, and its student becomes the center BRP perturbs."""
+    """--recombine distill (Figure 3's ablation) runs end to end: eq. 9 gets the offspring rolled out
+    in that generation, in order, with the returns of their own roll-outs, and its student becomes
+    the center BRP perturbs."""
     trace, handed = LoopTrace(monkeypatch), []
     real_distill = bel.distill
 
@@ -2402,9 +2403,11 @@ def test_distillation_is_handed_the_rolled_out_offspring_and_their_returns(tmp_p
 
     monkeypatch.setattr(bel, "distill", distill)
     n = 3
-    tiny_run(tmp_path, "--recombine", "distill", "--n-offspring", str(n), "--total-steps", "1600")
+    run_dir = tiny_run(tmp_path, "--recombine", "distill", "--n-offspring", str(n), "--total-steps", "1600")
     iterations = trace.iterations(n)
     assert len(handed) == len(iterations) == 2
+    assert int(read_eval(run_dir)[-1]["generation"]) == 2
+    assert [r["generation"] for r in read_rows(run_dir, "population.csv") if r["brp_target"]] == ["1"] * n
     for (actors, returns, student), episodes, center in zip(handed, iterations, trace.brp_centers):
         assert returns == [ret for _, ret, _ in episodes]
         assert all(torch.equal(a, flat(e[0])) for a, e in zip(actors, episodes))
@@ -2909,9 +2912,11 @@ def test_readme_claims_table_links_resolve():
             assert anchor in github_anchors(open(path).read()), link
 
 
-@pytest.mark.parametrize("ablation", [["--brp-max-delta", "0"], ["--alpha", "0"], ["--recombine", "distill"]])
+@pytest.mark.parametrize("ablation", [["--brp-max-delta", "0"], ["--alpha", "0"]])
 def test_figure_3_ablations_run(ablation, tmp_path):
-    """The ablations of Figure 3 run end to end; without BRP every offspring starts as the center."""
+    """The ablations of Figure 3 run end to end (distillation's in
+    test_distillation_is_handed_the_rolled_out_offspring_and_their_returns); without BRP every
+    offspring starts as the center."""
     run_dir = tiny_run(tmp_path, *ablation, "--total-steps", "1200")
     assert int(read_eval(run_dir)[-1]["generation"]) >= 2
     rows = [r for r in read_rows(run_dir, "population.csv") if r["brp_target"]]
