@@ -150,6 +150,9 @@ def drift(cfg, ckpt, updates, states=2000):
 
 def make_state(run_dir, threads):
     """A TD3 run at the paper's sizes (256-256, batch 256) to 100k env steps, with its checkpoint."""
+    if os.path.exists(run_dir):
+        raise plumbing.UsageError(f"--make-state {run_dir} exists: give a new folder, or use it with --state {run_dir} "
+                                  f"(an unfinished one continues with python td3_baseline.py --resume {run_dir})")
     argv = ["--total-steps", "100000", "--eval-every", "50000", "--eval-episodes", "2", "--run-dir", run_dir]
     td3_baseline.main(argv + (["--threads", str(threads)] if threads else []))
 

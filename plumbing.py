@@ -53,11 +53,12 @@ def cli(script, fn, *args):
     except RunError as e:
         print(f"{script}: error: {e}", file=sys.stderr)
         sys.exit(1)
-    except (MemoryError, RuntimeError) as e:  # torch's CPU allocator raises a RuntimeError
-        if isinstance(e, RuntimeError) and "can't allocate memory" not in str(e):
+    except (MemoryError, RuntimeError) as e:  # torch's CPU allocator raises a RuntimeError, CUDA's a subclass
+        gpu = isinstance(e, torch.OutOfMemoryError)
+        if isinstance(e, RuntimeError) and not gpu and "can't allocate memory" not in str(e):
             raise
-        print(f"{script}: error: out of memory; give smaller sizes (networks, batch, population, buffer or grid)",
-              file=sys.stderr)
+        print(f"{script}: error: out of {'GPU ' if gpu else ''}memory; give smaller sizes (networks, batch, population, "
+              "buffer or grid)", file=sys.stderr)
         sys.exit(1)
     except KeyboardInterrupt:
         print(f"{script}: interrupted; every file written so far is complete (resume from its last checkpoint, "

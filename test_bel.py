@@ -2055,12 +2055,16 @@ def test_a_damaged_center_is_one_line_for_play_and_bench(first_run, content, tmp
 
 
 def test_memory_run_out_is_one_line_and_exit_1(capsys):
-    """torch's and numpy's allocations beyond any machine (4 PB, 8 PB): one line naming the sizes to lower,
-    exit code 1; any other RuntimeError is not taken for one."""
-    for allocate in (lambda: torch.empty(10 ** 15), lambda: np.empty(10 ** 15)):
+    """torch's and numpy's allocations beyond any machine (4 PB, 8 PB), and the error CUDA's allocator
+    raises: one line naming the sizes to lower, exit code 1; any other RuntimeError is not taken for one."""
+    def cuda_allocate():
+        raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 4.00 PiB")
+
+    for allocate, memory in ((lambda: torch.empty(10 ** 15), "memory"), (lambda: np.empty(10 ** 15), "memory"),
+                             (cuda_allocate, "GPU memory")):
         code, err = exit_lines(lambda argv: plumbing.cli("bel.py", allocate), [], capsys)
-        assert code == 1 and err == ["bel.py: error: out of memory; give smaller sizes (networks, batch, population, "
-                                     "buffer or grid)"], err
+        assert code == 1 and err == [f"bel.py: error: out of {memory}; give smaller sizes (networks, batch, "
+                                     "population, buffer or grid)"], err
 
     def fails():
         raise RuntimeError("another error")
@@ -3354,6 +3358,7 @@ def test_bench_precision_and_numerics_run_on_a_saved_state(first_run, capsys):
     ("numerics", ["--threads", "-1"], "--threads must be at least 1, got -1"),
     ("numerics", ["--updates", "0"], "--updates must be at least 1, got 0"),
     ("numerics", ["hand-edited"], "config.json and checkpoint.pt do not make a learner (KeyError 'noise_in_action_units')"),
+    ("numerics", ["--make-state"], "exists: give a new folder, or use it with --state"),
 ])
 def test_bench_and_numerics_bad_input_is_one_line_and_exit_2(script, argv, message, first_run, tmp_path, capsys):
     import bench
@@ -3365,6 +3370,8 @@ def test_bench_and_numerics_bad_input_is_one_line_and_exit_2(script, argv, messa
         del cfg["noise_in_action_units"]
         json.dump(cfg, open(run_dir / "config.json", "w"))
         argv = ["--state", str(run_dir)]
+    elif argv == ["--make-state"]:
+        argv = ["--make-state", first_run]
     elif script == "numerics":
         argv = argv + ["--state", first_run]
     threads = torch.get_num_threads()
