@@ -53,10 +53,10 @@ def cli(script, fn, *args):
     except RunError as e:
         print(f"{script}: error: {e}", file=sys.stderr)
         sys.exit(1)
-    except (MemoryError, RuntimeError) as e:  # torch's CPU allocator raises a RuntimeError, CUDA's a subclass
-        gpu = isinstance(e, torch.OutOfMemoryError)
-        if isinstance(e, RuntimeError) and not gpu and "can't allocate memory" not in str(e):
+    except (MemoryError, RuntimeError) as e:
+        if not out_of_memory(e):
             raise
+        gpu = isinstance(e, torch.OutOfMemoryError)
         print(f"{script}: error: out of {'GPU ' if gpu else ''}memory; give smaller sizes (networks, batch, population, "
               "buffer or grid)", file=sys.stderr)
         sys.exit(1)
@@ -64,6 +64,12 @@ def cli(script, fn, *args):
         print(f"{script}: interrupted; every file written so far is complete (resume from its last checkpoint, "
               "if one was written, with --resume RUN_DIR)", file=sys.stderr)
         sys.exit(130)
+
+
+def out_of_memory(e):
+    """Whether e is a failed allocation: numpy's MemoryError, torch's on the CPU (a RuntimeError) or CUDA's."""
+    return (isinstance(e, (MemoryError, torch.OutOfMemoryError))
+            or isinstance(e, RuntimeError) and "can't allocate memory" in str(e))
 
 
 class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
@@ -634,6 +640,8 @@ class Run:
             meta = ckpt.pop("meta")
             ckpt["counters"]
         except Exception as e:
+            if out_of_memory(e):  # not the checkpoint's fault
+                raise
             raise UsageError(f"cannot read the checkpoint {path} ({type(e).__name__}); the run cannot be resumed") from None
         if meta.get("format") != CHECKPOINT_FORMAT:
             raise UsageError(f"the checkpoint {path} was written by an older {self.script} (one learner per "
@@ -648,12 +656,11 @@ class Run:
         another shape (a hand-edited file) ends as one line, not a traceback."""
         try:
             load(self.state, *args)
-        except torch.cuda.OutOfMemoryError:  # a RuntimeError, but not the checkpoint's fault
-            self.release()
-            raise
         except (KeyError, IndexError, RuntimeError, TypeError, ValueError) as e:
-            detail = (str(e).splitlines() or [""])[0][:200]
             self.release()
+            if out_of_memory(e):  # a RuntimeError, but not the checkpoint's fault
+                raise
+            detail = (str(e).splitlines() or [""])[0][:200]
             raise UsageError(f"the checkpoint {self.dir}/checkpoint.pt is incomplete ({type(e).__name__} {detail}); "
                              "the run cannot be resumed") from None
         except BaseException:  # its own one-line errors (a checkpoint from before the bounded step)

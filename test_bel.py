@@ -2073,6 +2073,29 @@ def test_memory_run_out_is_one_line_and_exit_1(capsys):
         plumbing.cli("bel.py", fails)
 
 
+@pytest.mark.parametrize("where", ["reading", "restoring"])
+def test_memory_run_out_on_resume_is_not_a_damaged_checkpoint(where, checkpointed_runs, tmp_path, capsys, monkeypatch):
+    """An allocation that fails while --resume reads the checkpoint (torch.load) or restores it into the
+    learner and buffer is the out-of-memory line, exit 1, not "cannot read" or "incomplete"; the
+    folder is left as it was and can be resumed."""
+    run_dir = str(tmp_path / "run")
+    shutil.copytree(checkpointed_runs[0], run_dir)
+    before = {name: open(os.path.join(run_dir, name), "rb").read() for name in sorted(os.listdir(run_dir))}
+
+    def no_memory(*args, **kwargs):
+        raise RuntimeError("[enforce fail at alloc_cpu.cpp:116] data. DefaultCPUAllocator: can't allocate memory: "
+                           "you tried to allocate 1099511627776 bytes. Error code 12 (Cannot allocate memory)")
+
+    monkeypatch.setattr(*((plumbing.torch, "load") if where == "reading" else (bel.Population, "load")), no_memory)
+    code, err = exit_lines(bel.main, ["--resume", run_dir], capsys)
+    assert code == 1 and err == ["bel.py: error: out of memory; give smaller sizes (networks, batch, population, "
+                                 "buffer or grid)"], err
+    assert {name: open(os.path.join(run_dir, name), "rb").read() for name in sorted(os.listdir(run_dir))} == before
+    fd = plumbing.lock_run_dir(run_dir)  # released: this process can take it again
+    assert fd is not None
+    os.close(fd)
+
+
 def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
     """An exploding learning rate makes a loss infinite or NaN: the run stops naming generation and
     offspring, exit code 1, and the checkpoint written at the first evaluation is intact."""
