@@ -113,9 +113,12 @@ def resume_args(build_parser, argv):
         return build_parser().parse_args(argv)
     given = {a.split("=")[0] for a in argv if a.startswith("--")}
     cfg = load_config(args.resume)
-    made_by = "td3_baseline.py" if cfg.get("algo") == "td3" else "bel.py"
+    if "algo" not in cfg:  # every run's config.json names its algo, and so the script that resumes it
+        raise UsageError(f"{args.resume}/config.json has no algo, which names the script that resumes the run: "
+                         "copy config.json again from the run")
+    made_by = "td3_baseline.py" if cfg["algo"] == "td3" else "bel.py"
     if build_parser().prog != made_by:
-        raise UsageError(f"{args.resume} is a {cfg.get('algo', 'bel')} run of {made_by}: resume it with "
+        raise UsageError(f"{args.resume} is a {cfg['algo']} run of {made_by}: resume it with "
                          f"python {made_by} --resume {args.resume}")
     build_parser().parse_args(argv)  # argparse's own error for anything it does not know
     if "--matmul" in given:

@@ -1964,6 +1964,7 @@ def test_bad_checkpoint_is_one_line_and_exit_2(checkpointed_runs, damage, messag
     (lambda cfg: {**cfg, "n_offspring": "two"}, "argument --n-offspring: invalid int value: 'two'"),
     (lambda cfg: {k: v for k, v in cfg.items() if k != "lr"}, "config.json has no lr"),
     (lambda cfg: {k: v for k, v in cfg.items() if k != "env"}, "config.json has no env"),
+    (lambda cfg: {k: v for k, v in cfg.items() if k != "algo"}, "config.json has no algo, which names the script"),
     (lambda cfg: {**cfg, "lr": None}, "config.json: lr is null"),
     (lambda cfg: {**cfg, "ensemble": "no"}, "ensemble is 'no', not true or false"),
     (lambda cfg: {**cfg, "threads_used": "2"}, "records '2' threads"),
