@@ -2185,13 +2185,15 @@ def test_generations_csv_records_the_center_and_brp_steps(first_run):
 
 
 def test_center_stays_bounded_over_many_generations(tmp_path):
-    """Six generations of a tiny run with the default step: the center's largest |w| stays below 100
-    in every generation (eq. 6's literal step takes it to about 1e3 in four)."""
-    run_dir = tiny_run(tmp_path, "--total-steps", "2800", "--eval-every", "4000", "--eval-episodes", "1")
+    """Six generations of a short 64-64 run with the default step: the center's largest |w| stays
+    below 10 in every generation. Eq. 6's literal step (--brp-step literal) takes this run past 300
+    in four and past 1e5 in five; at 16-16 it stays below 10 too, so the test runs at 64-64."""
+    run_dir = tiny_run(tmp_path, "--hidden", "64,64", "--max-episode-steps", "100", "--total-steps", "1600",
+                       "--eval-every", "4000", "--eval-episodes", "1")
     gens = read_rows(run_dir, "generations.csv")
-    assert len(gens) >= 6
+    assert len(gens) == 6
     largest = [max(float(r[f"center_max_w{k}"]) for k in (1, 2, 3)) for r in gens]
-    assert max(largest) < 100, largest
+    assert max(largest) < 10, largest
 
 
 class LoopTrace:
