@@ -963,19 +963,23 @@ def test_stratified_targets_one_per_bin(seed):
 
 def test_stratified_targets_are_uniform_within_their_bins_and_shuffled():
     """Over 2000 draws of 5 targets on [0, 1] (no clip): a target's place within its bin is U[0, 1]
-    (Kolmogorov-Smirnov, 1.95 / sqrt(N) is the 0.1% level), and the 120 orders of the ranks are
-    equally likely (Pearson's chi-square, 119 degrees of freedom: 172.4 at 0.1%)."""
+    (Kolmogorov-Smirnov, 1.95 / sqrt(N) is the 0.1% level) and independent of the other bins' places
+    (each pair's correlation below 4 / sqrt(draws), beyond the 0.1% level over the 10 pairs), and
+    the 120 orders of the ranks are equally likely (Pearson's chi-square, 119 degrees of freedom:
+    172.4 at 0.1%)."""
     n, draws = 5, 2000
     g = torch.Generator().manual_seed(0)
-    within, orders = [], collections.Counter()
-    for _ in range(draws):
+    places, orders = np.zeros((draws, n)), collections.Counter()
+    for k in range(draws):
         t = np.array(brp.stratified_targets(n, 1.0, g, floor=0.0))
         ranks = np.argsort(np.argsort(t))
-        within += list(t * n - ranks)  # rank j lies in bin [j, j + 1] / n
+        places[k, ranks] = t * n - ranks  # rank j lies in bin [j, j + 1] / n
         orders[tuple(ranks)] += 1
-    u = np.sort(within)
+    u = np.sort(places.flatten())
     ks = np.max(np.maximum(np.arange(1, len(u) + 1) / len(u) - u, u - np.arange(len(u)) / len(u)))
     assert ks < 1.95 / math.sqrt(len(u)), ks
+    corr = np.corrcoef(places.T)[np.triu_indices(n, 1)]
+    assert np.abs(corr).max() < 4 / math.sqrt(draws), corr
     expected = draws / math.factorial(n)
     counts = [orders[p] for p in itertools.permutations(range(n))]
     assert sum((c - expected) ** 2 / expected for c in counts) < 172.4, orders
@@ -1231,6 +1235,25 @@ def test_distill_moves_center_toward_weighted_mean_teacher():
     assert_unchanged(center, before_center)
     for a, s in zip(actors, snaps):
         assert_unchanged(a, s)
+
+
+def test_distill_starts_from_the_center_and_draws_every_state():
+    """Eq. 9's student starts from the current center (no steps: a copy of it, not of the best
+    offspring), and its minibatches are drawn from all the given states, not from a part of them."""
+    actors = make_population(3, 60, hidden=(16, 16))
+    center = make_population(1, 61, hidden=(16, 16))[0]
+    returns, states = [1.0, 5.0, 2.0], torch.randn(256, 4, generator=torch.Generator().manual_seed(1))
+    student = recombine.distill(center, actors, returns, states, n_steps=0)
+    assert student is not center and all(torch.equal(a, b) for a, b in zip(student.parameters(), center.parameters()))
+    seen = []
+    hook = center.register_forward_pre_hook(lambda module, args: seen.append(args[0]))  # the student is a copy: it has the hook
+    try:
+        recombine.distill(center, actors, returns, states, n_steps=100, batch_size=64,
+                          generator=torch.Generator().manual_seed(2))
+    finally:
+        hook.remove()
+    rows = {tuple(x.tolist()) for batch in seen for x in batch}
+    assert len(seen) == 100 and len(rows) > 0.95 * len(states)  # 1 - e^-25 of them, by chance alone
 
 
 # ----------------------------------------------------------------------------------------------
