@@ -2101,7 +2101,7 @@ def test_memory_run_out_is_one_line_and_exit_1(capsys):
 def test_memory_run_out_on_resume_is_not_a_damaged_checkpoint(where, checkpointed_runs, tmp_path, capsys, monkeypatch):
     """An allocation that fails while --resume reads the checkpoint (torch.load) or restores it into the
     learner and buffer is the out-of-memory line, exit 1, not "cannot read" or "incomplete"; the
-    folder is left as it was and can be resumed."""
+    folder is left as it was, its lock released."""
     run_dir = str(tmp_path / "run")
     shutil.copytree(checkpointed_runs[0], run_dir)
     before = {name: open(os.path.join(run_dir, name), "rb").read() for name in sorted(os.listdir(run_dir))}
