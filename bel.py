@@ -36,7 +36,7 @@ from td3 import TD3, Actor, ReplayBuffer, linears, transition_rows
 
 def build_parser():
     p = parser("bel.py", __doc__.split("\n")[0])
-    p.add_argument("--env", default="HalfCheetah-v4", help="gymnasium env id with a bounded Box action space")
+    p.add_argument("--env", default="HalfCheetah-v4", help="gymnasium env id with vector observations and a bounded Box action space")
     p.add_argument("--seed", type=int, default=0, help="every random stream (torch generators, env resets) derives from it")
     p.add_argument("--total-steps", type=int, default=1_000_000,
                    help="env steps of all offspring, warm-up included; the last iteration ends past it by up to lambda episodes")

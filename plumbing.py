@@ -267,14 +267,24 @@ def make_env(env_id, max_episode_steps=None, **kwargs):
         env = gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError) as e:  # ImportError: a "module:Env" id whose module is missing
         raise UsageError(f"cannot make env {env_id!r}: {str(e).rstrip('.')} (an id such as HalfCheetah-v4)") from None
-    space = env.action_space
-    if not isinstance(space, gym.spaces.Box):
-        raise UsageError(f"env {env_id!r} has a {type(space).__name__} action space; BEL needs a bounded Box")
+    space, obs_space = env.action_space, env.observation_space
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        raise UsageError(f"env {env_id!r} has a {describe_space(space)} action space; BEL and TD3 need a bounded Box "
+                         "of one dimension")
     if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
-        raise UsageError(f"env {env_id!r} has an unbounded Box action space; BEL needs finite action bounds")
+        raise UsageError(f"env {env_id!r} has an unbounded Box action space; BEL and TD3 need finite action bounds")
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        raise UsageError(f"env {env_id!r} has a {describe_space(obs_space)} observation space; BEL and TD3 take "
+                         "observation vectors: wrap the env in gymnasium.wrappers.FlattenObservation and register that")
     if env.spec is None or env.spec.max_episode_steps is None:
         raise UsageError(f"env {env_id!r} has no time limit; give one with --max-episode-steps")
     return env
+
+
+def describe_space(space):
+    """"Discrete", or "Box of shape (8, 8, 3)" for a Box that is not one vector."""
+    name = type(space).__name__
+    return f"{name} of shape {space.shape}" if isinstance(space, gym.spaces.Box) and len(space.shape) != 1 else name
 
 
 def env_rng(env):

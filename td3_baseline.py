@@ -22,7 +22,7 @@ from td3 import TD3, ReplayBuffer
 
 def build_parser():
     p = parser("td3_baseline.py", "TD3 baseline (Fujimoto et al. 2018, published defaults)")
-    p.add_argument("--env", default="HalfCheetah-v4", help="gymnasium env id with a bounded Box action space")
+    p.add_argument("--env", default="HalfCheetah-v4", help="gymnasium env id with vector observations and a bounded Box action space")
     p.add_argument("--seed", type=int, default=0, help="every random stream (torch generators, env resets) derives from it")
     p.add_argument("--total-steps", type=int, default=1_000_000, help="env steps, random start steps included")
     p.add_argument("--start-steps", type=int, default=25_000, help="uniformly random steps before training")

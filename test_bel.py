@@ -1734,6 +1734,39 @@ def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     assert not os.listdir(tmp_path)
 
 
+class SpacesEnv(gym.Env):
+    """An env with the observation and action spaces it is given, for make_env's checks."""
+
+    def __init__(self, observation_space, action_space):
+        self.observation_space, self.action_space = observation_space, action_space
+
+
+BOX = gym.spaces.Box(-1.0, 1.0, (3,))
+
+
+@pytest.mark.parametrize("spaces, limit, message", [
+    ((gym.spaces.Dict({"pos": BOX}), BOX), 50, "has a Dict observation space; BEL and TD3 take observation vectors"),
+    ((gym.spaces.Box(0, 255, (8, 8, 3), np.uint8), BOX), 50, "has a Box of shape (8, 8, 3) observation space"),
+    ((BOX, gym.spaces.Box(-1.0, 1.0, (2, 2))), 50, "has a Box of shape (2, 2) action space; BEL and TD3 need a bounded Box"),
+    ((BOX, gym.spaces.Box(-np.inf, np.inf, (2,))), 50, "has an unbounded Box action space"),
+    ((BOX, BOX), None, "has no time limit; give one with --max-episode-steps"),
+], ids=["dict observations", "image observations", "2-D actions", "unbounded actions", "no time limit"])
+@pytest.mark.parametrize("script", ["bel.py", "td3_baseline.py"])
+def test_an_env_whose_spaces_we_cannot_use_is_one_line_and_exit_2(script, spaces, limit, message, tmp_path, capsys):
+    """A registered env whose observations are not one vector, whose actions are not one bounded
+    vector, or without a time limit: one line naming it, exit 2, no run folder (not a traceback
+    from deep inside the run)."""
+    env_id = "test_bel/Spaces-v0"
+    gym.register(env_id, entry_point=lambda: SpacesEnv(*spaces), max_episode_steps=limit)
+    try:
+        main = {"bel.py": bel.main, "td3_baseline.py": td3_baseline.main}[script]
+        code, err = exit_lines(main, ["--env", env_id, "--out", str(tmp_path)], capsys)
+    finally:
+        del gym.registry[env_id]
+    assert code == 2 and len(err) == 1 and err[0].startswith(f"{script}: error: env {env_id!r} ") and message in err[0], err
+    assert not os.listdir(tmp_path)
+
+
 def test_td3_baseline_negative_seed_is_one_line_and_exit_2(tmp_path, capsys):
     code, err = exit_lines(td3_baseline.main, ["--seed", "-1", "--out", str(tmp_path)], capsys)
     assert code == 2 and err == ["td3_baseline.py: error: --seed must be a finite number >= 0, got -1"]
@@ -1832,7 +1865,7 @@ def test_bad_input_from_the_shell_has_no_traceback(tmp_path):
     proc = subprocess.run([sys.executable, "bel.py", "--env", "CartPole-v1", "--out", str(tmp_path)],
                           cwd=HERE, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
-    assert "Traceback" not in proc.stderr and "BEL needs a bounded Box" in proc.stderr
+    assert "Traceback" not in proc.stderr and "BEL and TD3 need a bounded Box" in proc.stderr
 
 
 def test_ctrl_c_stops_at_the_next_iteration_with_a_checkpoint(tmp_path):
