@@ -228,11 +228,11 @@ def sweep(args):
         os.makedirs(args.out, exist_ok=True)
     except OSError as e:
         raise UsageError(f"cannot make the sweep's folder --out {args.out} ({e.strerror}); give another --out") from None
+    ex = executor(args)  # first: where SLURM is missing, its one line is all that is printed
     todo = [job for job in jobs(args) if status(job.run_dir) != "done"]
     total = len(args.envs) * len(args.algos) * len(args.seeds)
     print(f"sweep of {total} runs in {args.out}: {total - len(todo)} done, {len(todo)} to run ({args.cluster})",
           flush=True)
-    ex = executor(args)
     if args.cluster == "slurm":
         submitted = ex.submit_array(todo) if todo else []
         for job, s in zip(todo, submitted):

@@ -3264,6 +3264,20 @@ def test_sweep_submits_to_slurm_with_its_flags(tmp_path):
         assert line in script, line
 
 
+def test_sweep_to_slurm_without_slurm_is_one_line_and_exit_2(tmp_path, capsys, monkeypatch):
+    """--cluster slurm where srun is not on PATH: one line that says so and what to do, and nothing else
+    printed, before any run folder."""
+    import sweep
+    monkeypatch.setenv("PATH", str(tmp_path))  # no srun here
+    with pytest.raises(SystemExit) as exit_info:
+        sweep.main(sweep_cmd(tmp_path / "sweep", "--cluster", "slurm")[2:])
+    printed = capsys.readouterr()
+    err = printed.err.strip().splitlines()
+    assert exit_info.value.code == 2 and len(err) == 1 and printed.out == "", printed
+    assert err[0].startswith("sweep.py: error: --cluster slurm needs SLURM here") and err[0].endswith("use --cluster local")
+    assert not glob.glob(str(tmp_path / "sweep" / "HalfCheetah*"))
+
+
 def test_play_video_writes_a_gif_or_says_why(first_run, tmp_path):
     """--play --video: a GIF of the first episode where MuJoCo renders offscreen, else one line and exit 2."""
     gif = tmp_path / "center.gif"
