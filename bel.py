@@ -28,7 +28,7 @@ import torch
 from brp import STEPS, brp, divergence, rare_units, sensitivity, step_stats, stratified_targets
 from btt import btt_loss
 from plumbing import (Run, RunError, UsageError, add_matmul_arg, add_noise_args, add_run_dir_args, check_args, cli,
-                      env_rng, load_config, make_env, parser, positive_ints, quiet_known_warnings, random_action,
+                      env_rng, load_center, make_env, parser, positive_ints, quiet_known_warnings, random_action,
                       resume_args, rollout, set_threads, stream_seeds, warn_if_nothing_trains)
 from recombine import distill, recombine
 from td3 import TD3, Actor, ReplayBuffer, linears, transition_rows
@@ -331,18 +331,11 @@ def train(args):
 
 def play(args):
     """--play: the run's center policy, without noise, for --episodes episodes; --video FILE records the first."""
-    cfg = load_config(args.play)
+    cfg, actor = load_center(args.play)
     env = make_env(cfg["env"], cfg.get("max_episode_steps"), **({"render_mode": "rgb_array"} if args.video else {}))
     if args.video and has_track_camera(env):  # follow the body, in small frames for a light file
         env = make_env(cfg["env"], cfg.get("max_episode_steps"), render_mode="rgb_array", camera_name="track",
                        width=200, height=200)
-    actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
-    path = os.path.join(args.play, "center.pt")
-    try:
-        actor.load_state_dict(torch.load(path, map_location="cpu"))
-    except Exception as e:
-        raise UsageError(f"cannot load the center policy {path} ({type(e).__name__}); copy center.pt again from its "
-                         "run") from None
     env.reset(seed=args.seed)
     frames = [] if args.video else None
     if args.video:

@@ -326,19 +326,6 @@ def top_share(actions_a, actions_b, share=0.01):
     return (per_state[:max(1, round(share * len(per_state)))].sum() / per_state.sum()).item()
 
 
-def saved_center(run_dir):
-    """A run folder's config and its center.pt as a td3.Actor; one line if either cannot be read."""
-    cfg = plumbing.load_config(run_dir)
-    path = os.path.join(run_dir, "center.pt")
-    try:
-        actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
-        actor.load_state_dict(torch.load(path, map_location="cpu"))
-    except Exception as e:
-        raise plumbing.UsageError(f"cannot load a center from {run_dir} ({type(e).__name__}); copy its center.pt again "
-                                  "from its run") from None
-    return cfg, actor
-
-
 def own_states(run_dir, actor, n, seed=0):
     """n states of the actor's own roll-outs with the runs' exploration noise (0.1), shuffled."""
     cfg = plumbing.load_config(run_dir)
@@ -361,7 +348,7 @@ def brp_steps(run_dirs, targets=(0.05, 0.1), draws=5, search=256, heldout=2000):
     if search < 1:
         raise plumbing.UsageError(f"--brp-states must be at least 1, got {search}")
     plumbing.set_threads(1)
-    centers = [(run_dir, *saved_center(run_dir)) for run_dir in run_dirs]  # bad folders fail before any output
+    centers = [(run_dir, *plumbing.load_center(run_dir)) for run_dir in run_dirs]  # bad folders fail before any output
     print(f"\nmachine: {plumbing.machine()['cpu']}; {search} search states and {heldout} held-out states of each actor's own "
           f"noisy roll-outs; mean (max) over {draws} draws per row\n")
     print("| actor | step | target | largest step | share on least sensitive 1% | d search | d held-out | "

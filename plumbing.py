@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 import delayed_env  # noqa: F401  (registers DelayedHalfCheetah-v4/-v5)
-from td3 import MATMULS, matmul_precision, transition_rows
+from td3 import MATMULS, Actor, matmul_precision, transition_rows
 
 # ------------------------------------------------------------------------------------------------
 # Errors and arguments
@@ -395,6 +395,28 @@ def load_config(run_dir):
     if not isinstance(cfg, dict):
         raise UsageError(f"{run_dir}/config.json is not a run's config (a JSON object)")
     return cfg
+
+
+def load_center(run_dir):
+    """A run folder's config.json and its center.pt as a td3.Actor (CPU), or one line that says which
+    of the two cannot be read."""
+    cfg = load_config(run_dir)
+    limit = cfg.get("max_episode_steps")
+    try:
+        actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
+        ok = isinstance(cfg["env"], str) and (limit is None or type(limit) is int)
+    except Exception:  # a key missing, or a value of another type or shape
+        ok = False
+    if not ok:
+        raise UsageError(f"{run_dir}/config.json does not describe the center policy and its env (env, max_episode_steps, "
+                         "obs_dim, act_dim, action_low, action_high, hidden); copy config.json again from its run")
+    path = os.path.join(run_dir, "center.pt")
+    try:
+        actor.load_state_dict(torch.load(path, map_location="cpu"))
+    except Exception as e:  # torch's own message would advise weights_only=False
+        raise UsageError(f"cannot load the center policy {path} ({type(e).__name__}); copy center.pt again from its "
+                         "run") from None
+    return cfg, actor
 
 
 def make_run_dir(out, env_id, algo, seed):

@@ -2097,7 +2097,7 @@ def test_a_filesystem_without_locks_warns_and_goes_on(tmp_path, capsys, monkeypa
     assert sweep.status(str(run_dir)) == "done"
 
 
-@pytest.mark.parametrize("content", [b"not a checkpoint", bytes(range(256)) * 4])
+@pytest.mark.parametrize("content", [b"not a checkpoint", bytes(range(256)) * 4], ids=["text", "noise"])
 def test_a_damaged_center_is_one_line_for_play_and_bench(first_run, content, tmp_path, capsys):
     """center.pt as text or as noise: bel.py --play and bench.py --brp say so in one line, exit code 2
     (torch's own message, which advises weights_only=False, is not passed on)."""
@@ -2106,9 +2106,26 @@ def test_a_damaged_center_is_one_line_for_play_and_bench(first_run, content, tmp
     shutil.copytree(first_run, run_dir)
     (run_dir / "center.pt").write_bytes(content)
     for main, argv, start in [(bel.main, ["--play", str(run_dir), "--episodes", "1"], "bel.py: error: cannot load the center"),
-                              (bench.main, ["--brp", str(run_dir)], "bench.py: error: cannot load a center")]:
+                              (bench.main, ["--brp", str(run_dir)], "bench.py: error: cannot load the center")]:
         code, err = exit_lines(main, argv, capsys)
         assert code == 2 and len(err) == 1 and err[0].startswith(start) and "again from its run" in err[0], err
+
+
+@pytest.mark.parametrize("change", [{"obs_dim": None}, {"hidden": "abc"}, {"action_low": "abc"}, {"env": 5},
+                                    {"max_episode_steps": "abc"}],
+                         ids=["no obs_dim", "hidden a string", "action_low a string", "env a number", "limit a string"])
+def test_a_damaged_config_is_one_line_for_play_and_bench(first_run, change, tmp_path, capsys):
+    """A config.json without a policy field, or with one of another type or shape: bel.py --play and
+    bench.py --brp name config.json in one line, exit code 2 (not a traceback from the Actor or gymnasium)."""
+    import bench
+    run_dir = tmp_path / "run"
+    shutil.copytree(first_run, run_dir)
+    cfg = json.load(open(run_dir / "config.json"))
+    cfg.update(change)
+    json.dump({k: v for k, v in cfg.items() if v is not None}, open(run_dir / "config.json", "w"))
+    for main, argv in [(bel.main, ["--play", str(run_dir), "--episodes", "1"]), (bench.main, ["--brp", str(run_dir)])]:
+        code, err = exit_lines(main, argv, capsys)
+        assert code == 2 and len(err) == 1 and f"{run_dir}/config.json does not describe the center policy" in err[0], err
 
 
 def test_memory_run_out_is_one_line_and_exit_1(capsys):
