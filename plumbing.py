@@ -129,6 +129,11 @@ def resume_args(build_parser, argv):
     threads = args.threads if "--threads" in given else cfg.get("threads_used", cfg.get("threads"))
     if threads is not None and type(threads) is not int:
         raise UsageError(f"{args.resume}/config.json records {threads!r} threads; give --threads N")
+    cores = os.cpu_count() or 1
+    if "--threads" not in given and threads is not None and threads > cores:
+        print(f"warning: {args.resume} ran on {threads} threads and this machine has {cores} cores; it resumes on "
+              f"{threads}, as the same run (--threads {cores} is faster here and differs in the last bits)",
+              file=sys.stderr, flush=True)
     return settings_of(build_parser, cfg, args.resume, threads)
 
 

@@ -2042,16 +2042,26 @@ def test_resume_refuses_other_settings(checkpointed_runs, capsys):
     assert code == 2 and len(err) == 1 and "--alpha" in err[0]
 
 
-def test_resume_without_threads_keeps_the_runs_thread_count(checkpointed_runs, tmp_path):
+def test_resume_without_threads_keeps_the_runs_thread_count(checkpointed_runs, tmp_path, capsys):
     """A run started without --threads used all cores: its resume uses the count config.json
-    recorded (threads_used), not the resuming machine's, unless --threads is given."""
+    recorded (threads_used), not the resuming machine's, unless --threads is given. Where that count
+    is above this machine's cores, one warning line says so and names the --threads to give."""
     run_dir = str(tmp_path / "run")
     shutil.copytree(checkpointed_runs[0], run_dir)
     cfg = json.load(open(os.path.join(run_dir, "config.json")))
-    cfg["threads"], cfg["threads_used"] = None, 7
+    cores = os.cpu_count()
+    for used, warned in ((cores + 5, True), (1, False)):
+        cfg["threads"], cfg["threads_used"] = None, used
+        json.dump(cfg, open(os.path.join(run_dir, "config.json"), "w"))
+        assert bel.parse_args(["--resume", run_dir]).threads == used
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == ([f"warning: {run_dir} ran on {used} threads and this machine has {cores} cores; it resumes on "
+                        f"{used}, as the same run (--threads {cores} is faster here and differs in the last bits)"]
+                       if warned else []), err
+    cfg["threads_used"] = cores + 5
     json.dump(cfg, open(os.path.join(run_dir, "config.json"), "w"))
-    assert bel.parse_args(["--resume", run_dir]).threads == 7
     assert bel.parse_args(["--resume", run_dir, "--threads", "3"]).threads == 3
+    assert capsys.readouterr().err == ""
 
 
 def test_a_run_folder_in_use_is_refused_with_one_line(checkpointed_runs, tmp_path, capsys):
