@@ -43,8 +43,9 @@ class RunError(Exception):
     """The run cannot go on (a NaN, a full disk): one line, exit code 1."""
 
 
-def cli(script, fn, *args):
-    """Runs fn(*args); bad input, a failed run, memory run out and a second Ctrl-C end as one line and an exit code."""
+def cli(script, fn, *args, resume="resume from its last checkpoint, if one was written, with --resume RUN_DIR"):
+    """Runs fn(*args); bad input, a failed run, memory run out and a second Ctrl-C end as one line and an exit code
+    (`resume`: how to continue after the Ctrl-C)."""
     try:
         return fn(*args)
     except UsageError as e:
@@ -61,8 +62,7 @@ def cli(script, fn, *args):
               "buffer or grid)", file=sys.stderr)
         sys.exit(1)
     except KeyboardInterrupt:
-        print(f"{script}: interrupted; every file written so far is complete (resume from its last checkpoint, "
-              "if one was written, with --resume RUN_DIR)", file=sys.stderr)
+        print(f"{script}: interrupted; every file written so far is complete ({resume})", file=sys.stderr)
         sys.exit(130)
 
 

@@ -14,7 +14,8 @@ before their first checkpoint; a folder that holds a run of other settings stops
 before any job starts. A SLURM job that is
 preempted or reaches its time limit requeues itself and resumes (submitit's checkpointing). With
 the local executor the sweep waits for its jobs, then runs plot.py: OUT/results.md and the PNGs,
-and exits 1 if a job failed. With SLURM it submits and returns; call it again once the jobs are
+and exits 1 if a job failed; Ctrl-C there stops each running job after its iteration with a
+checkpoint, as for one run, and a second Ctrl-C quits at once. With SLURM it submits and returns; call it again once the jobs are
 done for the table. A run folder is used by one process at a time: a second sweep over the same
 folders stops each job it starts with one line.
 """
@@ -23,6 +24,7 @@ import importlib
 import io
 import os
 import shutil
+import signal
 import sys
 import time
 
@@ -239,25 +241,51 @@ def sweep(args):
             print(f"  {os.path.basename(job.run_dir)}: SLURM job {s.job_id}", flush=True)
         print("submitted; run the same command again once they are done for the table", flush=True)
         return
-    running, failed = [], []
-    while todo or running:
-        while todo and len(running) < args.parallel:
-            job = todo.pop(0)
-            running.append((job, ex.submit(job)))
-        time.sleep(0.5)
-        for job, s in [r for r in running if r[1].done()]:
-            running.remove((job, s))
-            try:
-                s.result()
-                print(f"  {os.path.basename(job.run_dir)}: {status(job.run_dir)}", flush=True)
-            except Exception as e:  # the job's own one-line error is in its log
-                failed.append(os.path.basename(job.run_dir))
-                print(f"  {failed[-1]}: failed ({job_error(s, job, e)}); log in {s.paths.stderr}", flush=True)
+    running, failed, stopping = [], [], []
+
+    def ctrl_c(signum, frame):  # the terminal's Ctrl-C reaches the running jobs too: each stops safely by itself
+        if stopping:
+            raise KeyboardInterrupt
+        stopping.append(True)
+        print("\nCtrl-C: each running job stops after its iteration with a checkpoint, and no other starts "
+              "(Ctrl-C again quits at once)", flush=True)
+
+    previous = signal.signal(signal.SIGINT, ctrl_c)
+    try:
+        while (todo and not stopping) or running:
+            while todo and not stopping and len(running) < args.parallel:
+                job = todo.pop(0)
+                running.append((job, submit(ex, job)))
+            time.sleep(0.5)
+            for job, s in [r for r in running if r[1].done()]:
+                running.remove((job, s))
+                try:
+                    s.result()
+                    print(f"  {os.path.basename(job.run_dir)}: {status(job.run_dir)}", flush=True)
+                except Exception as e:  # the job's own one-line error is in its log
+                    failed.append(os.path.basename(job.run_dir))
+                    print(f"  {failed[-1]}: failed ({job_error(s, job, e)}); log in {s.paths.stderr}", flush=True)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     plot_error = plot(args)
     problems = ([f"{len(failed)} of {total} runs failed ({', '.join(failed)}): each one's error is above and in its "
                  "log; fix it and run the same command again"] if failed else []) + ([plot_error] if plot_error else [])
     if problems:
         raise RunError("; ".join(problems))
+    if stopping:
+        left = sum(status(job.run_dir) != "done" for job in jobs(args))
+        print(f"stopped with {left} of {total} runs to finish; run the same command again to continue them", flush=True)
+
+
+def submit(ex, job):
+    """ex.submit(job), whose submitit controller starts with SIGINT ignored: a Ctrl-C in the terminal then
+    reaches the job itself, which stops after its iteration, and not the controller, which would kill it
+    (and print its traceback). The job sets its own Ctrl-C handler."""
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        return ex.submit(job)
+    finally:
+        signal.signal(signal.SIGINT, handler)
 
 
 def job_error(submitted, job, e):
@@ -284,7 +312,7 @@ def plot(args):
 
 def main(argv=None):
     quiet_known_warnings()
-    cli("sweep.py", sweep, cli("sweep.py", parse_args, argv))
+    cli("sweep.py", sweep, cli("sweep.py", parse_args, argv), resume="run the same command again to continue")
 
 
 if __name__ == "__main__":

@@ -3183,6 +3183,32 @@ def test_sweep_resumes_a_job_killed_mid_run(tmp_path, capsys):
     assert [r["return_mean"] for r in read_eval(run_dir)] == [r["return_mean"] for r in read_eval(whole)]
 
 
+def test_ctrl_c_in_a_local_sweep_stops_each_job_safely(tmp_path):
+    """Ctrl-C in the terminal of a local sweep (SIGINT to its whole process group): the job stops
+    after its iteration with a checkpoint and the sweep says how to continue, exit code 0 as for one
+    run; submitit's controller is not interrupted, so nothing prints a traceback or kills the job."""
+    import sweep
+    out = tmp_path / "sweep"
+    cmd = sweep_cmd(out, "--total-steps", "100000", algos="bel", seeds="0")
+    cmd[cmd.index("--parallel") + 1] = "1"
+    run_dir = out / "HalfCheetah-v4__bel__seed0"
+    proc = subprocess.Popen(cmd, cwd=HERE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not (run_dir / "checkpoint.pt").exists():
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)
+    out_text, err = proc.communicate(timeout=300)
+    logs = "".join(open(f).read() for f in glob.glob(str(out / "submitit" / "*" / "*.err")))
+    assert proc.returncode == 0 and "Traceback" not in out_text + err + logs, out_text + err + logs
+    assert "Ctrl-C: each running job stops after its iteration with a checkpoint" in out_text
+    assert "  HalfCheetah-v4__bel__seed0: resume" in out_text, out_text
+    assert out_text.strip().splitlines()[-1] == "stopped with 1 of 1 runs to finish; run the same command again to continue them"
+    assert sweep.status(str(run_dir)) == "resume"
+    job_out = "".join(open(f).read() for f in glob.glob(str(out / "submitit" / "*" / "*.out")))
+    assert "Ctrl-C: stopping after this iteration with a checkpoint" in job_out and "stopped at " in job_out, job_out
+
+
 def test_sweep_starts_afresh_a_job_killed_before_its_first_checkpoint(tmp_path):
     """A job killed with kill -9 after its config.json and before its first checkpoint: the same
     job again starts the folder afresh (no refusal of the folder) and ends as a run never killed."""
