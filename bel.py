@@ -28,7 +28,7 @@ import torch
 from brp import STEPS, brp, divergence, rare_units, sensitivity, step_stats, stratified_targets
 from btt import btt_loss
 from plumbing import (Run, RunError, UsageError, add_matmul_arg, add_noise_args, add_run_dir_args, check_args, cli,
-                      env_rng, load_center, make_env, parser, positive_ints, quiet_known_warnings, random_action,
+                      env_rng, folder, load_center, make_env, parser, positive_ints, quiet_known_warnings, random_action,
                       resume_args, rollout, set_threads, stream_seeds, warn_if_nothing_trains)
 from recombine import distill, recombine
 from td3 import TD3, Actor, ReplayBuffer, linears, transition_rows
@@ -72,7 +72,7 @@ def build_parser():
                    help="where the buffer and the updates run (roll-outs, BRP, recombination and evaluation stay on the CPU)")
     add_matmul_arg(p)
     add_run_dir_args(p)
-    p.add_argument("--play", metavar="RUN_DIR", help="run RUN_DIR's center policy without noise and print its returns")
+    p.add_argument("--play", type=folder, metavar="RUN_DIR", help="run RUN_DIR's center policy without noise and print its returns")
     p.add_argument("--episodes", type=int, default=10, help="episodes for --play")
     p.add_argument("--video", metavar="FILE", help="with --play: write a video of the first episode (.gif, or .mp4 with imageio-ffmpeg)")
     p.add_argument("--video-steps", type=int, default=200, help="with --video: the episode's first this many steps")

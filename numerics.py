@@ -159,8 +159,8 @@ def make_state(run_dir, threads):
 
 def build_parser():
     p = plumbing.parser("numerics.py", __doc__.split("\n")[0])
-    p.add_argument("--state", metavar="RUN_DIR", help="a run folder with a checkpoint.pt (td3_baseline.py or bel.py)")
-    p.add_argument("--make-state", metavar="RUN_DIR", help="first make the state: a TD3 run to 100k env steps here")
+    p.add_argument("--state", type=plumbing.folder, metavar="RUN_DIR", help="a run folder with a checkpoint.pt (td3_baseline.py or bel.py)")
+    p.add_argument("--make-state", type=plumbing.folder, metavar="RUN_DIR", help="first make the state: a TD3 run to 100k env steps here")
     p.add_argument("--batches", type=int, default=20, help="minibatches for item a")
     p.add_argument("--updates", type=int, default=1000, help="updates for item b")
     p.add_argument("--threads", type=int, default=None, help="torch threads (all cores if not given; --make-state: torch's default)")

@@ -189,9 +189,18 @@ def add_matmul_arg(p):
 
 def add_run_dir_args(p):
     """--out, --run-dir and --resume, as both training scripts take them."""
-    p.add_argument("--out", default="runs", help="folder for run directories")
-    p.add_argument("--run-dir", default=None, help="write into exactly this folder instead (as sweep.py does)")
-    p.add_argument("--resume", metavar="RUN_DIR", help="continue RUN_DIR from its last checkpoint, with its config")
+    p.add_argument("--out", type=folder, default="runs", help="folder for run directories")
+    p.add_argument("--run-dir", type=folder, default=None,
+                   help="write into exactly this folder instead (as sweep.py does)")
+    p.add_argument("--resume", type=folder, metavar="RUN_DIR",
+                   help="continue RUN_DIR from its last checkpoint, with its config")
+
+
+def folder(text):
+    """A folder's path; an empty one (an unset shell variable) is refused, not taken for the option left out."""
+    if not text:
+        raise argparse.ArgumentTypeError("needs a folder, got an empty path")
+    return text
 
 
 def positive_ints(text):

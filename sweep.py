@@ -28,8 +28,8 @@ import signal
 import sys
 import time
 
-from plumbing import (RunError, UsageError, cli, load_config, lock_run_dir, make_env, parser, quiet_known_warnings,
-                      settings_of)
+from plumbing import (RunError, UsageError, cli, folder, load_config, lock_run_dir, make_env, parser,
+                      quiet_known_warnings, settings_of)
 
 ALGOS = {"bel": ("bel", []), "td3-ensemble": ("bel", ["--ensemble"]), "td3": ("td3_baseline", []),
          "bel-no-brp": ("bel", ["--brp-max-delta", "0"]), "bel-no-btt": ("bel", ["--alpha", "0"]),
@@ -45,7 +45,7 @@ def build_parser():
     p.add_argument("--envs", required=True, help="comma-separated gymnasium env ids")
     p.add_argument("--seeds", required=True, help="a range such as 0-9, or a list such as 0,3,7")
     p.add_argument("--algos", required=True, help=f"comma-separated, of {', '.join(ALGOS)}")
-    p.add_argument("--out", required=True, help="the sweep's folder: one run folder per job, results.md")
+    p.add_argument("--out", type=folder, required=True, help="the sweep's folder: one run folder per job, results.md")
     p.add_argument("--cluster", choices=["local", "slurm"], default="local",
                    help="run the jobs here, or submit them to SLURM")
     p.add_argument("--parallel", type=int, default=1, help="jobs at a time (local), array parallelism (slurm)")
@@ -210,6 +210,11 @@ def jobs(args):
 
 def executor(args):
     import submitit
+    # Each job unpickles a Job and imports the scripts: from this folder, whatever the working directory.
+    paths = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    here = os.path.dirname(os.path.abspath(__file__))
+    if here not in paths:
+        os.environ["PYTHONPATH"] = os.pathsep.join([here, *paths])
     folder = os.path.join(args.out, "submitit", "%j")
     if args.cluster == "local":
         ex = submitit.LocalExecutor(folder=folder)

@@ -1725,6 +1725,9 @@ def test_set_threads_flushes_subnormals_on_every_thread(setup, flushed):
     (["--alpha", "inf"], "--alpha must be a finite number >= 0, got inf"),
     (["--brp-max-delta", "inf"], "--brp-max-delta must be a finite number >= 0, got inf"),
     (["--lr", "5", "--play", "runs/x"], "--play takes its settings from RUN_DIR/config.json; drop --lr"),
+    (["--resume", ""], "argument --resume: needs a folder, got an empty path"),  # was a new 1M-step run
+    (["--play", ""], "argument --play: needs a folder, got an empty path"),
+    (["--run-dir", ""], "argument --run-dir: needs a folder, got an empty path"),
 ])
 def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     """Bad input: one line on stderr that names the problem, exit code 2, no run folder."""
@@ -3104,8 +3107,8 @@ def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path, capsys):
     nothing; one with other settings, or an --out that cannot be a folder, is one line."""
     import sweep
     out = tmp_path / "sweep"
-    proc = subprocess.run(sweep_cmd(out), cwd=HERE, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    sweep.main(sweep_cmd(out)[2:])  # in this process (the other sweep tests start sweep.py from the shell)
+    assert "4 runs in" in capsys.readouterr().out
     names = sorted(f"HalfCheetah-v4__{a}__seed{s}" for a in ("bel", "td3") for s in (0, 1))
     assert sorted(d for d in os.listdir(out) if d.startswith("HalfCheetah")) == names
     for name in names:
@@ -3186,13 +3189,16 @@ def test_sweep_resumes_a_job_killed_mid_run(tmp_path, capsys):
 def test_ctrl_c_in_a_local_sweep_stops_each_job_safely(tmp_path):
     """Ctrl-C in the terminal of a local sweep (SIGINT to its whole process group): the job stops
     after its iteration with a checkpoint and the sweep says how to continue, exit code 0 as for one
-    run; submitit's controller is not interrupted, so nothing prints a traceback or kills the job."""
+    run; submitit's controller is not interrupted, so nothing prints a traceback or kills the job.
+    The sweep is started from another folder, where its job still finds the scripts."""
     import sweep
     out = tmp_path / "sweep"
     cmd = sweep_cmd(out, "--total-steps", "100000", algos="bel", seeds="0")
-    cmd[cmd.index("--parallel") + 1] = "1"
+    cmd[1], cmd[cmd.index("--parallel") + 1] = os.path.join(HERE, "sweep.py"), "1"
     run_dir = out / "HalfCheetah-v4__bel__seed0"
-    proc = subprocess.Popen(cmd, cwd=HERE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    proc = subprocess.Popen(cmd, cwd=elsewhere, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     deadline = time.time() + 300
     while time.time() < deadline and not (run_dir / "checkpoint.pt").exists():
