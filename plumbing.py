@@ -11,6 +11,7 @@ console    progress lines with an ETA from the recent rate, Ctrl-C as a safe sto
 import argparse
 import collections
 import csv
+import errno
 import fcntl
 import json
 import math
@@ -479,16 +480,19 @@ def lock_run_dir(path):
 
 
 def write_error(path, e):
-    """A failed write (a full disk, say) as one line: the file, the cause, the free space there."""
+    """A failed write as one line: the file, the cause, and the free space there (a full disk) or
+    that the folder refuses writes (a read-only filesystem, no permission)."""
+    refused = isinstance(e, OSError) and e.errno in (errno.EROFS, errno.EACCES, errno.EPERM)
     try:
         free = f"{shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free / 2**20:.0f} MiB free there"
     except OSError:
         free = "free space unknown"
     cause = e.strerror if isinstance(e, OSError) and e.strerror else f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
     run_dir = os.path.dirname(path)
-    then = (f"the last good checkpoint stays: free some space, then resume with --resume {run_dir}"
+    fix = "make the folder writable (or copy the run to one that is)" if refused else "free some space"
+    then = (f"the last good checkpoint stays: {fix}, then resume with --resume {run_dir}"
             if os.path.exists(os.path.join(run_dir, "checkpoint.pt")) else "the files written before it are complete")
-    return RunError(f"cannot write {path} ({cause}; {free}); {then}")
+    return RunError(f"cannot write {path} ({cause}{'' if refused else '; ' + free}); {then}")
 
 
 def save_atomic(obj, path):

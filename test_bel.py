@@ -1844,6 +1844,20 @@ def test_full_disk_on_a_csv_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch
     assert "eval.csv (No space left on device;" in err[0]
 
 
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EROFS, errno.EACCES], ids=["full", "read-only", "no permission"])
+def test_a_failed_write_names_its_cause_and_the_fix(code, tmp_path):
+    """A write refused by a full disk asks for space and says how much is free; one refused by a
+    read-only filesystem or a permission asks for a writable folder, and says nothing of space."""
+    (tmp_path / "checkpoint.pt").write_bytes(b"")
+    path = str(tmp_path / "eval.csv")
+    message = str(plumbing.write_error(path, OSError(code, os.strerror(code), path)))
+    assert message.startswith(f"cannot write {path} ({os.strerror(code)}")
+    full = code == errno.ENOSPC
+    assert ("MiB free there" in message) is full and ("free some space" in message) is full, message
+    assert ("make the folder writable" in message) is not full, message
+    assert message.endswith(f"then resume with --resume {tmp_path}")
+
+
 def test_the_smoke_command_prints_no_library_warnings(tmp_path):
     """The README's smoke run shows none of gymnasium's -v4 and MuJoCo's settotalmass warnings; other
     warnings still come through (checked: another DeprecationWarning, another MuJoCo warning)."""
