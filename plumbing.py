@@ -516,10 +516,7 @@ class CsvLog:
 
     def __init__(self, path, header, keep=None):
         self.path = path
-        rows = []
-        if keep is not None and os.path.exists(path):
-            with open(path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if keep(r)]
+        rows = [] if keep is None else kept_rows(path, header, keep)
         try:
             with open(path + ".tmp", "w", newline="") as f:  # then a rename: a kill never leaves half a file
                 writer = csv.DictWriter(f, header)
@@ -545,6 +542,34 @@ class CsvLog:
             self.file.close()
         except OSError:
             pass  # its rows were flushed, or their failure already reported
+
+
+def kept_rows(path, header, keep):
+    """On resume, the rows of the CSV at `path` that `keep` takes (those up to the checkpoint). A file
+    that is missing or damaged (another header, a kept row short or long, a cell `keep` cannot read)
+    stops the resume with one line: rewriting it would lose its rows for good."""
+    reader, rows, why = None, [], None
+    try:
+        with open(path, newline="") as f:
+            reader = csv.DictReader(f)
+            if reader.fieldnames is None or not set(reader.fieldnames) <= set(header):
+                why = f"is damaged (its header is not {','.join(header)})"
+            for r in reader if why is None else ():
+                if not keep(r):
+                    continue  # written after the checkpoint: dropped, damaged or not
+                if None in r or None in r.values():
+                    more = "more" if None in r else "fewer"
+                    why = f"is damaged (line {reader.line_num} has {more} cells than its header)"
+                    break
+                rows.append(r)
+    except FileNotFoundError:
+        why = "is missing"
+    except (OSError, ValueError, KeyError, TypeError) as e:  # a cell keep cannot read, or bytes that are not text
+        at = f"line {reader.line_num}: " if reader is not None and reader.line_num else ""
+        why = f"is damaged ({at}{type(e).__name__} {e})"
+    if why is not None:
+        raise UsageError(f"cannot resume: {path} {why}; copy it again from the run, or start a new run")
+    return rows
 
 
 EVAL_HEADER = ["steps", "generation", "updates", "wall_time", "update_time", "return_mean", "return_std"]

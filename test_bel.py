@@ -2032,6 +2032,49 @@ def test_bad_checkpoint_is_one_line_and_exit_2(checkpointed_runs, damage, messag
     assert code == 2 and len(err) == 1 and message in err[0]
 
 
+def damage_csv(path, damage):
+    """The CSV at `path` with its first data row's first cell not a number, an extra cell, its last row
+    cut short, another first line, or gone."""
+    lines = open(path, newline="").read().splitlines(keepends=True)
+    if damage == "missing":
+        os.remove(path)
+        return
+    if damage == "not a number":
+        lines[1] = "abc" + lines[1][lines[1].index(","):]
+    elif damage == "an extra cell":
+        lines[1] = lines[1].rstrip("\r\n") + ",9\r\n"
+    elif damage == "last row cut short":
+        lines[-1] = lines[-1][:lines[-1].rindex(",")] + "\r\n"
+    else:
+        lines[0] = "garbage\r\n"
+    open(path, "w", newline="").write("".join(lines))
+
+
+@pytest.mark.parametrize("name, damage, message", [
+    ("eval.csv", "not a number", "is damaged (line 2: ValueError invalid literal for int() with base 10: 'abc')"),
+    ("eval.csv", "an extra cell", "is damaged (line 2 has more cells than its header)"),
+    ("eval.csv", "last row cut short", "has fewer cells than its header)"),
+    ("population.csv", "another header", "is damaged (its header is not generation,offspring,"),
+    ("generations.csv", "missing", "is missing"),
+])
+def test_a_damaged_log_stops_the_resume_with_one_line(checkpointed_runs, name, damage, message, tmp_path, capsys):
+    """A resume rewrites each CSV with the rows written up to its checkpoint. One that is damaged
+    or gone (by hand, or a bad copy) stops it with one line naming the file, exit 2, and the
+    checkpoint left as it was: rewriting it would lose its rows for good."""
+    run_dir = str(tmp_path / "run")
+    shutil.copytree(checkpointed_runs[0], run_dir)
+    path = os.path.join(run_dir, name)
+    damage_csv(path, damage)
+    before = open(os.path.join(run_dir, "checkpoint.pt"), "rb").read()
+    code, err = exit_lines(bel.main, ["--resume", run_dir], capsys)
+    assert code == 2 and len(err) == 1 and err[0].startswith(f"bel.py: error: cannot resume: {path} ") and message in err[0], err
+    assert err[0].endswith("copy it again from the run, or start a new run")
+    assert open(os.path.join(run_dir, "checkpoint.pt"), "rb").read() == before
+    shutil.copy(os.path.join(checkpointed_runs[0], name), path)  # the file copied again: the resume goes on
+    bel.main(["--resume", run_dir])
+    assert read_rows(run_dir, name) == read_rows(checkpointed_runs[0], name)
+
+
 @pytest.mark.parametrize("edit, message", [
     (lambda cfg: [1, 2], "is not a run's config (a JSON object)"),
     (lambda cfg: {**cfg, "n_offspring": "two"}, "argument --n-offspring: invalid int value: 'two'"),
