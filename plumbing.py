@@ -215,20 +215,26 @@ def positive_ints(text):
 
 
 def check_args(args, at_least_1=(), non_negative=(), positive=(), optional_at_least_1=(), unit_interval=()):
-    """The range checks: each failure names its option."""
-    flag = lambda name: "--" + name.replace("_", "-")  # noqa: E731
+    """The range checks: each failure names its option, and on --resume the config.json it came from
+    (--threads aside, which a resume may be given)."""
+    def bad(name, rule):
+        if getattr(args, "resume", None) and name != "threads":
+            return UsageError(f"{args.resume}/config.json: {name} must be {rule}, got {getattr(args, name)}; the run "
+                              "cannot be resumed")
+        return UsageError(f"--{name.replace('_', '-')} must be {rule}, got {getattr(args, name)}")
+
     for name in at_least_1 + tuple(k for k in optional_at_least_1 if getattr(args, k) is not None):
         if getattr(args, name) < 1:
-            raise UsageError(f"{flag(name)} must be at least 1, got {getattr(args, name)}")
+            raise bad(name, "at least 1")
     for name in non_negative:  # NaN fails each comparison; inf is no setting either
         if not 0 <= getattr(args, name) < math.inf:
-            raise UsageError(f"{flag(name)} must be a finite number >= 0, got {getattr(args, name)}")
+            raise bad(name, "a finite number >= 0")
     for name in positive:
         if not 0 < getattr(args, name) < math.inf:
-            raise UsageError(f"{flag(name)} must be a finite number > 0, got {getattr(args, name)}")
+            raise bad(name, "a finite number > 0")
     for name in unit_interval:
         if not 0 <= getattr(args, name) <= 1:
-            raise UsageError(f"{flag(name)} must be in [0, 1], got {getattr(args, name)}")
+            raise bad(name, "in [0, 1]")
 
 
 # ------------------------------------------------------------------------------------------------

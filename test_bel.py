@@ -2084,6 +2084,8 @@ def test_a_damaged_log_stops_the_resume_with_one_line(checkpointed_runs, name, d
     (lambda cfg: {**cfg, "lr": None}, "config.json: lr is null"),
     (lambda cfg: {**cfg, "ensemble": "no"}, "ensemble is 'no', not true or false"),
     (lambda cfg: {**cfg, "threads_used": "2"}, "records '2' threads"),
+    (lambda cfg: {**cfg, "seed": -5}, "config.json: seed must be a finite number >= 0, got -5; the run cannot be resumed"),
+    (lambda cfg: {**cfg, "tau": 2.0}, "config.json: tau must be in [0, 1], got 2.0; the run cannot be resumed"),
 ])
 def test_bad_config_on_resume_is_one_line_and_exit_2(checkpointed_runs, edit, message, tmp_path, capsys):
     """A hand-edited config.json: not an object, a value of the wrong type, a setting it lacks (never
