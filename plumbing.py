@@ -425,9 +425,13 @@ def load_center(run_dir):
     limit = cfg.get("max_episode_steps")
     try:
         actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
-        ok = isinstance(cfg["env"], str) and (limit is None or type(limit) is int)
+        ok = isinstance(cfg["env"], str) and (limit is None or type(limit) is int and limit >= 1)
     except Exception:  # a key missing, or a value of another type or shape
         ok = False
+    if ok:
+        env = make_env(cfg["env"])
+        ok = env.observation_space.shape[0] == cfg["obs_dim"] and env.action_space.shape[0] == cfg["act_dim"]
+        env.close()
     if not ok:
         raise UsageError(f"{run_dir}/config.json does not describe the center policy and its env (env, max_episode_steps, "
                          "obs_dim, act_dim, action_low, action_high, hidden); copy config.json again from its run")

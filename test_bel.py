@@ -2184,8 +2184,9 @@ def test_a_damaged_center_is_one_line_for_play_and_bench(first_run, content, tmp
 
 
 @pytest.mark.parametrize("change", [{"obs_dim": None}, {"hidden": "abc"}, {"action_low": "abc"}, {"env": 5},
-                                    {"max_episode_steps": "abc"}],
-                         ids=["no obs_dim", "hidden a string", "action_low a string", "env a number", "limit a string"])
+                                    {"max_episode_steps": "abc"}, {"max_episode_steps": 0}, {"env": "Hopper-v4"}],
+                         ids=["no obs_dim", "hidden a string", "action_low a string", "env a number", "limit a string",
+                              "limit 0", "another env's sizes"])
 def test_a_damaged_config_is_one_line_for_play_and_bench(first_run, change, tmp_path, capsys):
     """A config.json without a policy field, or with one of another type or shape: bel.py --play and
     bench.py --brp name config.json in one line, exit code 2 (not a traceback from the Actor or gymnasium)."""
