@@ -157,6 +157,12 @@ def group_runs(runs):
             if len(values) > 1:
                 raise SystemExit(f"plot.py: error: the {algo} runs on {env} differ in {key} ({', '.join(sorted(values))}); "
                                  "give plot.py one setting at a time")
+        seen = {}
+        for r in group:  # a run copied twice (into two folders) would count twice
+            if r["seed"] in seen:
+                raise SystemExit(f"plot.py: error: {seen[r['seed']]} and {r['path']} are both the {algo} run on {env} of "
+                                 f"seed {r['seed']}: give one of them")
+            seen[r["seed"]] = r["path"]
     return dict(sorted(groups.items()))
 
 

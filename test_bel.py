@@ -2914,6 +2914,19 @@ def test_plot_refuses_to_average_runs_of_other_settings(checkpointed_runs, tmp_p
     assert not os.path.exists(tmp_path / "out")
 
 
+def test_plot_counts_a_seed_once(first_run, tmp_path, capsys):
+    """The same run in two folders (copied twice, say): not one row of seeds 0, 0 but one line naming
+    both folders; the same path given twice is refused too."""
+    import plot
+    copy = str(tmp_path / "copy")
+    shutil.copytree(first_run, copy)
+    code, err = exit_lines(plot.main, [first_run, copy, "--out", str(tmp_path / "out")], capsys)
+    assert code == f"plot.py: error: {first_run} and {copy} are both the bel run on HalfCheetah-v4 of seed 0: give one of them"
+    code, err = exit_lines(plot.main, [first_run, first_run, "--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and err == [f"plot.py: error: {first_run} is given twice: each run counts once"]
+    assert not os.path.exists(tmp_path / "out")
+
+
 def fake_run(root, seed, steps, returns, wall=600.0, **settings):
     """A run folder with only what plot.py reads: config.json and eval.csv."""
     path = root / f"seed{seed}-{len(os.listdir(root))}"
