@@ -11,13 +11,13 @@ own flag wins over the same run option (bel-no-btt keeps --alpha 0 beside --alph
 Each job's folder is OUT/<env>__<algo>__seed<seed> (no timestamp). Calling the same command again
 skips the finished runs, resumes the others from their checkpoints and starts afresh those killed
 before their first checkpoint; a folder that holds a run of other settings stops it, with one line,
-before any job starts. A SLURM job that is
-preempted or reaches its time limit requeues itself and resumes (submitit's checkpointing). With
-the local executor the sweep waits for its jobs, then runs plot.py: OUT/results.md and the PNGs,
-and exits 1 if a job failed; Ctrl-C there stops each running job after its iteration with a
-checkpoint, as for one run, and a second Ctrl-C quits at once. With SLURM it submits and returns; call it again once the jobs are
-done for the table. A run folder is used by one process at a time: a second sweep over the same
-folders stops each job it starts with one line.
+before any job starts. A SLURM job that is preempted or reaches its time limit requeues itself
+and resumes (submitit's checkpointing). With the local executor the sweep waits for its jobs,
+then runs plot.py: OUT/results.md and the PNGs, and exits 1 if a job failed; Ctrl-C there stops
+each running job after its iteration with a checkpoint, as for one run, and a second Ctrl-C quits
+at once. With SLURM it submits and returns; call it again once the jobs are done for the table.
+A run folder is used by one process at a time: a second sweep over the same folders stops each
+job it starts with one line.
 """
 import contextlib
 import importlib
