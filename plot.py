@@ -23,8 +23,8 @@ def read_csv(path):
         return list(csv.DictReader(f))
 
 
-# The columns plot.py reads from each of a run's CSVs, and the type each holds (population.csv's may be
-# empty: generation 0 has no targets).
+# The columns plot.py reads from each of a run's CSVs, and the type each holds (population.csv's are
+# all empty in generation 0, which has no targets).
 COLUMNS = {"eval.csv": {"steps": int, "generation": int, "wall_time": float, "return_mean": float},
            "population.csv": {"generation": int, "brp_target": float, "brp_divergence": float, "btt_target": float,
                               "trained_divergence": float},
@@ -38,10 +38,12 @@ def read_run_csv(path):
         if None in row or None in row.values():
             raise ValueError(f"{name} line {i} has {'more' if None in row else 'fewer'} fields than its header")
         checks = {**COLUMNS[name], **{k: float for k in row if k.startswith("center_max_w")}}
+        if name == "population.csv" and all(row.get(c) == "" for c in checks if c != "generation"):
+            checks = {"generation": int}
         for column, kind in checks.items():
             value = row.get(column)
             try:
-                (name == "population.csv" and column != "generation" and value == "") or kind(value)
+                kind(value)
             except (TypeError, ValueError):
                 raise ValueError(f"{name} line {i}: {column} is {value!r}") from None
     return rows
@@ -81,6 +83,37 @@ def format_hours(seconds):
     return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
 
 
+def config_problem(cfg):
+    """What plot.py cannot read in a run's config.json, or None: each key it reads must hold what the
+    training scripts write there."""
+    def number(x):
+        return type(x) in (int, float)
+
+    def count(x, least=0):
+        return type(x) is int and x >= least
+
+    def commit(c, known=True):  # a resume's entry names no commit where git was not there
+        return isinstance(c, dict) and (not known and "commit" not in c or
+                                        isinstance(c.get("commit"), str) and type(c.get("dirty")) is bool)
+
+    needed = {"env": (lambda x: isinstance(x, str), "a string"), "seed": (count, "a whole number >= 0"),
+              "eval_every": (lambda x: count(x, 1), "a whole number >= 1")}
+    optional = {"algo": (lambda x: isinstance(x, str), "a string"), "total_steps": (lambda x: count(x, 1), "a whole number >= 1"),
+                "matmul": (lambda x: isinstance(x, str), "a string"), "git": (commit, "a commit and whether it was dirty"),
+                "resumed_with": (lambda x: isinstance(x, list) and all(commit(c, known=False) for c in x), "a list of commits")}
+    if cfg.get("algo", "bel") == "bel":
+        needed.update({"alpha": (number, "a number"), "brp_max_delta": (number, "a number"),
+                       "recombine": (lambda x: isinstance(x, str), "a string")})
+        optional["brp_step"] = (lambda x: isinstance(x, str), "a string")
+    missing = [k for k in needed if k not in cfg]
+    if missing:
+        return f"has no {', '.join(missing)}"
+    for key, (ok, what) in {**needed, **optional}.items():
+        if key in cfg and not ok(cfg[key]):
+            return f"has {key} {json.dumps(cfg[key])}, where the run wrote {what}"
+    return None
+
+
 def load_run(path, until=None):
     """A run folder as a dict: env, algo, seed, eval grid steps and returns, population rows. With
     `until`, the run as it stood at that many env steps: its evaluations up to that grid step, and
@@ -91,10 +124,9 @@ def load_run(path, until=None):
             cfg = json.load(f)
         if not isinstance(cfg, dict):
             raise ValueError("config.json is not a JSON object")
-        needed = ("env", "seed", "eval_every") + (("alpha", "brp_max_delta", "recombine") if cfg.get("algo", "bel") == "bel" else ())
-        missing = [k for k in needed if k not in cfg]
-        if missing:
-            raise ValueError(f"config.json has no {', '.join(missing)}")
+        problem = config_problem(cfg)
+        if problem:
+            raise ValueError(f"config.json {problem}")
         rows = read_run_csv(os.path.join(path, "eval.csv"))
         population = read_run_csv(pop_path) if os.path.exists(pop_path) else []
         generations = read_run_csv(gen_path) if os.path.exists(gen_path) else []

@@ -1476,6 +1476,37 @@ def tiny_run(tmp_path, *extra):
     return bel.train(bel.parse_args(TINY + ["--out", str(tmp_path), *extra]))
 
 
+# A test marked script(ARGS...) checks what `python ARGS...` did in HERE: its `finished` fixture is
+# that finished process, and "{folder}" in ARGS an empty folder of its own. The session starts every
+# such script at once, at the lowest priority (nice 19), so that they run on what the in-process
+# tests (one thread mostly) leave idle and slow none of them; each test then waits for its own.
+STARTED = {}
+
+
+@pytest.fixture(scope="session", autouse=True)
+def start_scripts(request, tmp_path_factory):
+    env = {k: v for k, v in os.environ.items() if k != "PYTEST_ADDOPTS"}  # an outer pytest's options stay out
+    for item in request.session.items:
+        mark = item.get_closest_marker("script")
+        if mark is not None:
+            folder = str(tmp_path_factory.mktemp("script"))
+            argv = [sys.executable, *(a.replace("{folder}", folder) for a in mark.args)]
+            proc = subprocess.Popen(argv, cwd=HERE, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            os.setpriority(os.PRIO_PROCESS, proc.pid, 19)
+            STARTED[item.nodeid] = folder, proc
+    yield
+    for _, proc in STARTED.values():  # the scripts of tests that did not run (pytest -x after a failure)
+        proc.kill()
+
+
+@pytest.fixture
+def finished(request):
+    """The finished script of this test (a subprocess.CompletedProcess) and its folder."""
+    folder, proc = STARTED.pop(request.node.nodeid)
+    out, err = proc.communicate(timeout=600)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err), folder
+
+
 def read_eval(run_dir):
     with open(os.path.join(run_dir, "eval.csv")) as f:
         return list(csv.DictReader(f))
@@ -1674,37 +1705,42 @@ def test_help_shows_every_default(script):
         assert "(default: 256,256)" in sections["--hidden"]
 
 
-def test_same_seed_same_run(first_run, tmp_path):
+@pytest.mark.script("-c", f"import bel; bel.HELDOUT_STATES = 300; bel.main({TINY + ['--run-dir', '{folder}/again']!r})")
+def test_same_seed_same_run(finished, first_run, tmp_path):
     """Same seed, same CPU, one thread: a second run, in another process, gives identical evaluation
     returns, also when its diagnostics measure BRP's divergence on another number of held-out states
     (they have their own random stream, so what is logged changes no run)."""
-    code = f"import bel; bel.HELDOUT_STATES = 300; bel.main({TINY + ['--run-dir', str(tmp_path / 'again')]!r})"
-    proc = subprocess.Popen([sys.executable, "-c", code], cwd=HERE, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)
-    other = tiny_run(tmp_path / "other", "--seed", "1")  # meanwhile, on the other core
-    err = proc.communicate(timeout=300)[1]
-    assert proc.returncode == 0, err[-2000:]
-    again = tmp_path / "again"
+    other = tiny_run(tmp_path / "other", "--seed", "1")
+    proc, folder = finished
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    again = os.path.join(folder, "again")
     assert [r["return_mean"] for r in read_eval(again)] == [r["return_mean"] for r in read_eval(first_run)]
     heldout = [[r["brp_divergence_heldout"] for r in read_rows(d, "population.csv")] for d in (again, first_run)]
     assert heldout[0] != heldout[1]
     assert [r["return_mean"] for r in read_eval(other)] != [r["return_mean"] for r in read_eval(first_run)]
 
 
-@pytest.mark.parametrize("setup, flushed", [
-    ("torch.set_num_threads(2)", False),
-    ("plumbing.set_threads(2)", True),
+def subnormals_after(setup):
+    """A script that runs `setup`, then counts the nonzero products x * 1 on all of torch's threads, x the
+    smallest subnormal (bit pattern 1, made without float arithmetic; IEEE gives x * 1 = x)."""
+    return pytest.mark.script("-c", f"import torch, bel, plumbing; {setup}; "
+                              "x = torch.ones(1 << 20, dtype=torch.int32).view(torch.float32); "
+                              "print(int((x * 1.0).count_nonzero()))")
+
+
+@pytest.mark.parametrize("flushed", [
+    pytest.param(False, marks=subnormals_after("torch.set_num_threads(2)"), id="torch"),
+    pytest.param(True, marks=subnormals_after("plumbing.set_threads(2)"), id="set_threads"),
     # a flush after torch's threads exist reaches the calling thread only: this test sees every thread
-    ("torch.set_num_threads(2); torch.ones(1 << 20).mul_(2); plumbing.set_threads(2)", False),
+    pytest.param(False, marks=subnormals_after("torch.set_num_threads(2); torch.ones(1 << 20).mul_(2); "
+                                               "plumbing.set_threads(2)"), id="set_threads-too-late"),
 ])
-def test_set_threads_flushes_subnormals_on_every_thread(setup, flushed):
-    """plumbing.set_threads flushes subnormal floats to zero on all of torch's threads. The input is the
-    smallest subnormal (bit pattern 1), made without float arithmetic; IEEE gives x * 1 = x."""
-    code = (f"import torch, bel, plumbing; {setup}; x = torch.ones(1 << 20, dtype=torch.int32).view(torch.float32); "
-            "print(int((x * 1.0).count_nonzero()))")
-    proc = subprocess.run([sys.executable, "-c", code], cwd=HERE, capture_output=True, text=True, timeout=120)
-    nonzero = int(proc.stdout)
-    assert (nonzero == 0) if flushed else (nonzero > 0), proc.stderr[-2000:]
+def test_set_threads_flushes_subnormals_on_every_thread(flushed, finished):
+    """plumbing.set_threads flushes subnormal floats to zero on all of torch's threads, if called
+    before torch starts them."""
+    proc, _ = finished
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (int(proc.stdout) == 0) is flushed, proc.stdout
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -1819,9 +1855,9 @@ def full_disk_at(monkeypatch, name, after=0):
 def test_full_disk_is_one_line_exit_1_and_resume_finishes_the_run(name, first_run, tmp_path, capsys, monkeypatch):
     """A disk that fills up while a checkpoint or center.pt is written: one line naming the file and
     the free space, exit code 1, no .tmp left, the last good checkpoint kept; --resume then ends the
-    run as the run done in one go (first_run, the same settings)."""
+    run as the run done in one go (first_run, the same settings but a later end: its first 800 steps)."""
     full_disk_at(monkeypatch, name, after=1)
-    code, err = exit_lines(bel.main, TINY + ["--out", str(tmp_path)], capsys)
+    code, err = exit_lines(bel.main, TINY + ["--total-steps", "800", "--out", str(tmp_path)], capsys)
     run_dir = os.path.join(tmp_path, os.listdir(tmp_path)[0])
     assert code == 1 and len(err) == 1, err
     assert f"cannot write {os.path.join(run_dir, name)}" in err[0] and "MiB free there" in err[0]
@@ -1830,8 +1866,10 @@ def test_full_disk_is_one_line_exit_1_and_resume_finishes_the_run(name, first_ru
     assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["counters"]["env_steps"] == 400
     monkeypatch.undo()
     bel.main(["--resume", run_dir])
-    for log in ("eval.csv", "population.csv"):
-        assert read_rows(run_dir, log) == read_rows(first_run, log)
+    evals = read_rows(run_dir, "eval.csv")
+    assert int(evals[-1]["steps"]) == 800 and evals == [r for r in read_rows(first_run, "eval.csv") if int(r["steps"]) <= 800]
+    population = read_rows(run_dir, "population.csv")  # the tell at 800 steps writes generation 0's rows
+    assert population and population == [r for r in read_rows(first_run, "population.csv") if int(r["generation"]) == 0]
 
 
 def test_full_disk_on_a_csv_is_one_line_and_exit_1(tmp_path, capsys, monkeypatch):
@@ -1858,29 +1896,34 @@ def test_a_failed_write_names_its_cause_and_the_fix(code, tmp_path):
     assert message.endswith(f"then resume with --resume {tmp_path}")
 
 
-def test_the_smoke_command_prints_no_library_warnings(tmp_path):
-    """The README's smoke run shows none of gymnasium's -v4 and MuJoCo's settotalmass warnings; other
-    warnings still come through (checked: another DeprecationWarning, another MuJoCo warning)."""
-    smoke = ["--n-offspring", "2", "--hidden", "16,16", "--batch-size", "16", "--warmup-steps", "400",
-             "--total-steps", "800", "--eval-every", "400", "--eval-episodes", "2", "--max-episode-steps", "200",
-             "--threads", "1", "--out", str(tmp_path)]
-    proc = subprocess.run([sys.executable, "bel.py", *smoke], cwd=HERE, capture_output=True, text=True, timeout=300)
+SMOKE = ["--n-offspring", "2", "--hidden", "16,16", "--batch-size", "16", "--warmup-steps", "400", "--total-steps",
+         "800", "--eval-every", "400", "--eval-episodes", "2", "--max-episode-steps", "200", "--threads", "1"]
+OTHER_WARNINGS = ("import warnings, mujoco, numpy as np, plumbing; plumbing.quiet_known_warnings(); "
+                  "warnings.warn('another', DeprecationWarning); "
+                  "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><joint type=\"slide\"/>"
+                  "<geom size=\"0.1\"/></body></worldbody></mujoco>'); d = mujoco.MjData(m); d.qvel[0] = np.nan; "
+                  "mujoco.mj_step(m, d)")
+
+
+@pytest.mark.script("bel.py", *SMOKE, "--out", "{folder}")
+def test_the_smoke_command_prints_no_library_warnings(finished):
+    """The README's smoke run (to 800 steps) shows none of gymnasium's -v4 and MuJoCo's settotalmass warnings."""
+    proc, _ = finished
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
     # "  gen" lines are the progress lines a slow (busy) machine prints within an iteration
     assert all(line.startswith(("bel on", "steps ", "  gen ", "done in")) for line in proc.stdout.splitlines())
-    others = ("import warnings, mujoco, numpy as np, plumbing; plumbing.quiet_known_warnings(); "
-              "warnings.warn('another', DeprecationWarning); "
-              "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><joint type=\"slide\"/>"
-              "<geom size=\"0.1\"/></body></worldbody></mujoco>'); d = mujoco.MjData(m); d.qvel[0] = np.nan; "
-              "mujoco.mj_step(m, d)")
-    proc = subprocess.run([sys.executable, "-W", "always", "-c", others], cwd=HERE, capture_output=True, text=True,
-                          timeout=120)
+
+
+@pytest.mark.script("-W", "always", "-c", OTHER_WARNINGS)
+def test_other_library_warnings_still_come_through(finished):
+    """Only those two are silenced: another DeprecationWarning, another MuJoCo warning still print."""
+    proc, _ = finished
     assert "another" in proc.stderr and "Nan, Inf or huge value in QVEL" in proc.stderr
 
 
-def test_bad_input_from_the_shell_has_no_traceback(tmp_path):
-    proc = subprocess.run([sys.executable, "bel.py", "--env", "CartPole-v1", "--out", str(tmp_path)],
-                          cwd=HERE, capture_output=True, text=True, timeout=120)
+@pytest.mark.script("bel.py", "--env", "CartPole-v1", "--out", "{folder}")
+def test_bad_input_from_the_shell_has_no_traceback(finished):
+    proc, _ = finished
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr and "BEL and TD3 need a bounded Box" in proc.stderr
 
@@ -2889,11 +2932,24 @@ def last_cell(text, k, value):
      "config.json has no alpha"),
     ("eval.csv", lambda text: text.rstrip("\n").rsplit(",", 1)[0] + "\n", "eval.csv line 5 has fewer fields"),
     ("generations.csv", lambda text: last_cell(text, 2, "oops"), "generations.csv line 4: center_max_w1 is 'oops'"),
+    ("population.csv", lambda text: last_cell(text, 2, ""), "population.csv line 7: brp_target is ''"),
+    *[("config.json", lambda text, change=change: json.dumps({**json.loads(text), **change}), message) for change, message in [
+        ({"eval_every": 0}, "config.json has eval_every 0, where the run wrote a whole number >= 1"),
+        ({"eval_every": "400"}, 'config.json has eval_every "400", where'),
+        ({"seed": [0]}, "config.json has seed [0], where the run wrote a whole number >= 0"),
+        ({"seed": True}, "config.json has seed true, where"),
+        ({"algo": 3}, "config.json has algo 3, where the run wrote a string"),
+        ({"alpha": "0.5"}, 'config.json has alpha "0.5", where the run wrote a number'),
+        ({"git": None}, "config.json has git null, where the run wrote a commit and whether it was dirty"),
+        ({"resumed_with": "abc"}, 'config.json has resumed_with "abc", where the run wrote a list of commits'),
+        ({"resumed_with": [{"commit": 5, "dirty": False}]}, "config.json has resumed_with"),
+    ]],
 ])
 def test_plot_of_a_damaged_run_folder_is_one_line(first_run, name, damage, message, tmp_path, capsys):
-    """A run folder whose files do not read as a run's (noise, a cell that is not a number, a cut-off
-    last line, a config.json without what plot.py reads): one line naming the folder, before any file is
-    written; a bad option or one run folder given twice: one line and exit 2."""
+    """A run folder whose files do not read as a run's (noise, a cell that is not a number or emptied, a
+    cut-off last line, a config.json without what plot.py reads, or with a value of another type): one
+    line naming the folder, before any file is written; a bad option or one run folder given twice:
+    one line and exit 2."""
     import plot
     run = tmp_path / "run"
     shutil.copytree(first_run, run)
@@ -2994,12 +3050,12 @@ class KeepAxes:
 def test_plot_draws_the_curve_and_the_divergences_it_reads(tmp_path):
     """learning_curves.png: the line is the mean over seeds at their common steps; diversity.png: BRP's
     panel is brp_divergence against brp_target, BTT's trained_divergence against btt_target, per
-    offspring row of population.csv, generation 0 (no BTT target yet) left out."""
+    offspring row of population.csv, generation 0 (no targets yet) left out."""
     matplotlib = pytest.importorskip("matplotlib")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import plot
-    population = [(0, 0.05, 0.051, "", ""), (1, 0.02, 0.019, 0.03, 0.04), (1, 0.08, 0.083, 0.09, 0.07),
+    population = [(0, "", "", "", ""), (1, 0.02, 0.019, 0.03, 0.04), (1, 0.08, 0.083, 0.09, 0.07),
                   (2, 0.06, 0.058, 0.01, 0.02)]
     paths = []
     for seed, grid in ((0, ([100, 200], [1.0, 3.0])), (1, ([100, 200], [2.0, 7.0]))):
@@ -3114,9 +3170,9 @@ def test_figure_3_ablations_run(ablation, tmp_path):
         assert all(float(r["brp_target"]) == 0 and float(r["brp_divergence"]) == 0 for r in rows)
 
 
-def test_bench_quick_runs_to_the_end():
-    proc = subprocess.run([sys.executable, "bench.py", "--quick"], cwd=HERE, capture_output=True, text=True,
-                          timeout=240)
+@pytest.mark.script("bench.py", "--quick")
+def test_bench_quick_runs_to_the_end(finished):
+    proc, _ = finished
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = [line for line in proc.stdout.splitlines() if line.startswith("| ")]
     assert [line.split(".")[0] for line in lines[1:]] == ["| 1", "| 2", "| 3", "| 3", "| 3", "| 4", "| 5"]
@@ -3175,35 +3231,45 @@ def sweep_cmd(out, *extra, algos="bel,td3", seeds="0-1"):
 
 
 def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path, capsys):
-    """Two algos x two seeds with the local executor: one finished run folder per job at a stable
-    path, the run options where each script takes them, results.md by plot.py; a second call trains
-    nothing; one with other settings, or an --out that cannot be a folder, is one line."""
+    """Every (env, algo, seed) of a grid is one job, with its own folder at a stable path, its env and
+    seed. Two algos x one seed with the local executor: one finished run folder per job, the run
+    options where each script takes them, results.md by plot.py; a second call trains nothing; one
+    with other settings, or an --out that cannot be a folder, is one line."""
     import sweep
     out = tmp_path / "sweep"
-    sweep.main(sweep_cmd(out)[2:])  # in this process (the other sweep tests start sweep.py from the shell)
-    assert "4 runs in" in capsys.readouterr().out
-    names = sorted(f"HalfCheetah-v4__{a}__seed{s}" for a in ("bel", "td3") for s in (0, 1))
+    grid = sweep_cmd(out, seeds="0-2")[2:]
+    grid[grid.index("--envs") + 1] = "HalfCheetah-v4,Hopper-v4"
+    planned = {os.path.basename(j.run_dir): (j.script, j.argv) for j in sweep.jobs(sweep.parse_args(grid))}
+    assert sorted(planned) == sorted(f"{e}__{a}__seed{s}" for e in ("HalfCheetah-v4", "Hopper-v4")
+                                     for a in ("bel", "td3") for s in (0, 1, 2))
+    for name, (script, argv) in planned.items():
+        env, algo, seed = name.split("__")
+        assert script == {"bel": "bel", "td3": "td3_baseline"}[algo]
+        assert argv[:4] == ["--env", env, "--seed", seed[len("seed"):]] and argv.count("--seed") == 1
+    sweep.main(sweep_cmd(out, seeds="0")[2:])  # in this process (the other sweep tests start sweep.py from the shell)
+    assert "2 runs in" in capsys.readouterr().out
+    names = ["HalfCheetah-v4__bel__seed0", "HalfCheetah-v4__td3__seed0"]
     assert sorted(d for d in os.listdir(out) if d.startswith("HalfCheetah")) == names
     for name in names:
         rows = read_eval(out / name)
         assert int(rows[-1]["steps"]) >= 600
         cfg = json.load(open(out / name / "config.json"))
         assert (cfg["n_offspring"] == 2 and cfg["warmup_steps"] == 200) if "bel" in name else cfg["start_steps"] == 200
-        assert cfg["seed"] == int(name[-1]) and cfg["hidden"] == [8, 8]
+        assert cfg["seed"] == 0 and cfg["hidden"] == [8, 8]
     table = (out / "results.md").read_text()
-    assert "| HalfCheetah-v4 | bel | 0-1 | 600 |" in table and "| HalfCheetah-v4 | td3 | 0-1 | 600 |" in table
+    assert "| HalfCheetah-v4 | bel | 0 | 600 |" in table and "| HalfCheetah-v4 | td3 | 0 | 600 |" in table
     stamps = {name: os.path.getmtime(out / name / "eval.csv") for name in names}
-    sweep.main(sweep_cmd(out, "--threads", "2")[2:])  # another thread count is the same runs
-    assert "4 done, 0 to run" in capsys.readouterr().out
+    sweep.main(sweep_cmd(out, "--threads", "2", seeds="0")[2:])  # another thread count is the same runs
+    assert "2 done, 0 to run" in capsys.readouterr().out
     assert stamps == {name: os.path.getmtime(out / name / "eval.csv") for name in names}
     # Other settings over the same folders: one line naming the first folder and the setting, before any job.
-    code, err = exit_lines(sweep.main, sweep_cmd(out, "--lr", "5e-4", "--hidden", "16,16")[2:], capsys)
+    code, err = exit_lines(sweep.main, sweep_cmd(out, "--lr", "5e-4", "--hidden", "16,16", seeds="0")[2:], capsys)
     assert code == 2 and err == [f"sweep.py: error: {out}/HalfCheetah-v4__bel__seed0 holds a run with --hidden 8,8, "
                                  "--lr 0.001, where this grid gives --hidden 16,16, --lr 0.0005: give another --out, "
                                  "or the run's settings"], err
     cfg_path = out / "HalfCheetah-v4__bel__seed0" / "config.json"  # as written before --brp-step: eq. 6 literally
     json.dump({k: v for k, v in json.load(open(cfg_path)).items() if k != "brp_step"}, open(cfg_path, "w"))
-    code, err = exit_lines(sweep.main, sweep_cmd(out)[2:], capsys)
+    code, err = exit_lines(sweep.main, sweep_cmd(out, seeds="0")[2:], capsys)
     assert code == 2 and len(err) == 1 and "holds a run with --brp-step literal, where this grid gives --brp-step authors" in err[0]
     (tmp_path / "file").write_text("")
     code, err = exit_lines(sweep.main, sweep_cmd(tmp_path / "file")[2:], capsys)
@@ -3236,7 +3302,7 @@ def test_sweep_resumes_a_job_killed_mid_run(tmp_path, capsys):
     """kill -9 of the sweep and its job mid-run; the same command again resumes the run from its
     checkpoint and ends with the eval.csv returns of an uninterrupted run."""
     import sweep
-    cmd = sweep_cmd(tmp_path / "killed", "--total-steps", "1400", algos="bel", seeds="0")
+    cmd = sweep_cmd(tmp_path / "killed", "--total-steps", "1000", algos="bel", seeds="0")
     run_dir = tmp_path / "killed" / "HalfCheetah-v4__bel__seed0"
     proc = subprocess.Popen(cmd, cwd=HERE, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
 
@@ -3252,7 +3318,7 @@ def test_sweep_resumes_a_job_killed_mid_run(tmp_path, capsys):
     job = next(sweep.jobs(sweep.parse_args(cmd[2:])))
     whole = bel.train(bel.parse_args(job.argv + ["--run-dir", str(tmp_path / "whole")]))  # the same run, in one go
     killer.join()
-    assert int(read_eval(run_dir)[-1]["steps"]) < 1400
+    assert int(read_eval(run_dir)[-1]["steps"]) < 1000
     capsys.readouterr()
     sweep.main(cmd[2:])
     assert "0 done, 1 to run" in capsys.readouterr().out
@@ -3444,25 +3510,30 @@ def spy(seen, name, fn):
 @pytest.fixture(scope="module")
 def bf16_run(tmp_path_factory):
     """A tiny BEL run with --matmul bf16, with the precision in force at each step of the loop
-    and what the run printed to stderr."""
+    and what the run printed to stderr, and the same run again in another process."""
     seen, patch = {}, pytest.MonkeyPatch()
     for module, name in [(td3.TD3, "update"), (bel, "brp"), (bel, "sensitivity"), (bel, "divergence"),
                          (bel, "recombine"), (bel, "rollout"), (plumbing, "evaluate")]:
         patch.setattr(module, name, spy(seen, name, getattr(module, name)))
+    again = tmp_path_factory.mktemp("bf16-again") / "run"  # the same run in another process, meanwhile on the other core
+    proc = subprocess.Popen([sys.executable, "bel.py", *TINY, "--matmul", "bf16", "--run-dir", str(again)], cwd=HERE,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     before, err = precision(), io.StringIO()
     try:
         with contextlib.redirect_stderr(err):
             run_dir = tiny_run(tmp_path_factory.mktemp("bf16"), "--matmul", "bf16")
     finally:
         patch.undo()
-    return run_dir, seen, before, err.getvalue()
+        again_err = proc.communicate(timeout=300)[1]
+    assert proc.returncode == 0, again_err[-2000:]
+    return run_dir, seen, before, err.getvalue(), str(again)
 
 
 def test_matmul_bf16_is_scoped_to_the_learners_update(bf16_run):
     """With --matmul bf16 every TD3 update runs under bf16 autocast, and BRP (eq. 5 and its search),
     the logged divergences, recombination, roll-outs and evaluation under the setting the process
     had before, which is left as it was."""
-    _, seen, before, _ = bf16_run
+    _, seen, before, _, _ = bf16_run
     assert before != "bf16" and precision() == before
     assert set(seen) == {"update", "brp", "sensitivity", "divergence", "recombine", "rollout", "evaluate"}
     assert seen.pop("update") == {"bf16"}
@@ -3476,9 +3547,10 @@ def test_brp_under_matmul_bf16_puts_every_offspring_within_eps(bf16_run):
     assert all(abs(float(r["brp_divergence"]) - float(r["brp_target"])) <= 5e-3 for r in rows)
 
 
-def test_same_seed_twice_with_matmul_bf16_gives_the_same_run(bf16_run, first_run, tmp_path):
-    """A second bf16 run of the seed equals the first, file for file, and differs from the fp32 run."""
-    again = tiny_run(tmp_path, "--matmul", "bf16")
+def test_same_seed_twice_with_matmul_bf16_gives_the_same_run(bf16_run, first_run):
+    """A second bf16 run of the seed, in another process, equals the first, file for file, and differs
+    from the fp32 run."""
+    again = bf16_run[-1]
     assert read_rows(again, "population.csv") != read_rows(first_run, "population.csv")
     for name in ("eval.csv", "population.csv", "generations.csv"):
         assert read_rows(again, name) == read_rows(bf16_run[0], name)
@@ -3491,7 +3563,7 @@ def test_config_records_the_matmul_and_the_cpus_bf16_units(bf16_run, first_run):
     and bf16_in_effect (whether a bf16 product differs from fp32's here); where the CPU has no bf16
     units, a bf16 run says in one line that it is slower than fp32 here."""
     flags = set(open("/proc/cpuinfo").read().split()) if os.path.exists("/proc/cpuinfo") else set()
-    run_dir, _, _, err = bf16_run
+    run_dir, _, _, err, _ = bf16_run
     assert json.load(open(os.path.join(run_dir, "config.json")))["matmul"] == "bf16"
     cfg = json.load(open(os.path.join(first_run, "config.json")))
     assert cfg["matmul"] == "fp32" and cfg["cpu_bf16"] is bool(flags & {"amx_bf16", "avx512_bf16", "bf16"})
@@ -3748,13 +3820,12 @@ def test_cuda_td3_baseline_end_to_end(tmp_path):
     assert load_center(run_dir)[1]["device"] == "cuda"
 
 
-def test_gpu_tests_are_skipped_cleanly_without_cuda():
+@pytest.mark.script("-c", "import sys, torch, pytest; torch.cuda.is_available = lambda: False; "
+                    "sys.exit(pytest.main(['-m', 'cuda', '-q', '-rs', '-p', 'no:cacheprovider', 'test_bel.py']))")
+def test_gpu_tests_are_skipped_cleanly_without_cuda(finished):
     """With torch.cuda.is_available faked to False, `pytest -m cuda` collects the GPU tests and
     skips each with its reason, exit code 0."""
-    code = ("import sys, torch, pytest; torch.cuda.is_available = lambda: False; "
-            "sys.exit(pytest.main(['-m', 'cuda', '-q', '-rs', '-p', 'no:cacheprovider', 'test_bel.py']))")
-    env = {k: v for k, v in os.environ.items() if k != "PYTEST_ADDOPTS"}  # options of an outer run change the summary
-    proc = subprocess.run([sys.executable, "-c", code], cwd=HERE, env=env, capture_output=True, text=True, timeout=300)
+    proc, _ = finished
     gpu_tests = [name for name in globals() if name.startswith("test_cuda_")]
     assert proc.returncode == 0, proc.stdout[-2000:]
     assert f"{len(gpu_tests)} skipped" in proc.stdout and "needs a CUDA device; torch sees none" in proc.stdout
