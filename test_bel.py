@@ -1476,35 +1476,91 @@ def tiny_run(tmp_path, *extra):
     return bel.train(bel.parse_args(TINY + ["--out", str(tmp_path), *extra]))
 
 
-# A test marked script(ARGS...) checks what `python ARGS...` did in HERE: its `finished` fixture is
-# that finished process, and "{folder}" in ARGS an empty folder of its own. The session starts every
-# such script at once, at the lowest priority (nice 19), so that they run on what the in-process
-# tests (one thread mostly) leave idle and slow none of them; each test then waits for its own.
-STARTED = {}
+# What tests only read the outcome of, a script or a run, runs in threads of the session, one per
+# core, in the order the tests come, at the lowest priority (nice 19): on the core that the
+# in-process tests (one thread mostly) leave idle, slowing none of them. A test marked script(ARGS...)
+# gets its `python ARGS...` as the fixture `finished`; "{folder}" in ARGS is an empty folder of its
+# own. RUNS are the runs of the fixtures named there, each in --out {folder}.
+RUNS = {"first_run": [["bel.py", *TINY]],
+        "ensemble_run": [["bel.py", *TINY, "--ensemble"]],
+        "checkpointed_runs": [["bel.py", *TINY, "--total-steps", "800"],
+                              ["bel.py", *TINY, "--total-steps", "800", "--hidden", "8,8"]],
+        "td3_run": [["td3_baseline.py", "--total-steps", "1500", "--start-steps", "500", "--eval-every", "500",
+                     "--eval-episodes", "2", "--hidden", "16,16", "--batch-size", "16", "--max-episode-steps", "200",
+                     "--threads", "1"]]}
+BACKGROUND = {}  # a test's node id, or (fixture, k) -> Background
+
+
+class Background:
+    def __init__(self, args, folder):
+        self.argv = [sys.executable, *(a.replace("{folder}", folder) for a in args)]
+        self.folder, self.done, self.proc, self.result = folder, threading.Event(), None, None
+
+    def run(self):
+        env = {k: v for k, v in os.environ.items() if k != "PYTEST_ADDOPTS"}  # an outer pytest's options stay out
+        try:
+            self.proc = subprocess.Popen(self.argv, cwd=HERE, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                         text=True)
+            os.setpriority(os.PRIO_PROCESS, self.proc.pid, 19)
+            out, err = self.proc.communicate(timeout=600)
+            self.result = subprocess.CompletedProcess(self.argv, self.proc.returncode, out, err)
+        finally:
+            self.done.set()
+
+    def wait(self):
+        assert self.done.wait(timeout=1200), f"{self.argv} did not finish"
+        assert self.result is not None, f"{self.argv} could not run"
+        return self.result
 
 
 @pytest.fixture(scope="session", autouse=True)
-def start_scripts(request, tmp_path_factory):
-    env = {k: v for k, v in os.environ.items() if k != "PYTEST_ADDOPTS"}  # an outer pytest's options stay out
+def background(request, tmp_path_factory):
     for item in request.session.items:
         mark = item.get_closest_marker("script")
-        if mark is not None:
-            folder = str(tmp_path_factory.mktemp("script"))
-            argv = [sys.executable, *(a.replace("{folder}", folder) for a in mark.args)]
-            proc = subprocess.Popen(argv, cwd=HERE, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            os.setpriority(os.PRIO_PROCESS, proc.pid, 19)
-            STARTED[item.nodeid] = folder, proc
+        needs = [(item.nodeid, mark.args)] if mark is not None else []
+        needs += [((name, k), args + ["--out", "{folder}"]) for name in RUNS if name in item.fixturenames
+                  for k, args in enumerate(RUNS[name])]
+        for key, args in needs:
+            if key not in BACKGROUND:
+                BACKGROUND[key] = Background(args, str(tmp_path_factory.mktemp("background")))
+    jobs, stopped = list(BACKGROUND.values()), threading.Event()
+    queue = iter(jobs)  # next() on a list iterator is atomic: each job goes to one worker
+
+    def worker():
+        for job in queue:
+            if stopped.is_set():
+                break
+            job.run()
+
+    for _ in range(os.cpu_count() or 1):  # while a test waits for one of them, the others use every core
+        threading.Thread(target=worker, daemon=True).start()
     yield
-    for _, proc in STARTED.values():  # the scripts of tests that did not run (pytest -x after a failure)
-        proc.kill()
+    stopped.set()
+    for job in jobs:  # those under way when the tests end (pytest -x after a failure)
+        if job.proc is not None and not job.done.is_set():
+            job.proc.kill()
 
 
 @pytest.fixture
 def finished(request):
     """The finished script of this test (a subprocess.CompletedProcess) and its folder."""
-    folder, proc = STARTED.pop(request.node.nodeid)
-    out, err = proc.communicate(timeout=600)
-    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err), folder
+    job = BACKGROUND[request.node.nodeid]
+    return job.wait(), job.folder
+
+
+def background_runs(name, tmp_path_factory):
+    """The run folders of RUNS[name], each finished; run now if no test chosen asks for the fixture by name."""
+    dirs = []
+    for k, args in enumerate(RUNS[name]):
+        job = BACKGROUND.get((name, k))
+        if job is None:  # only asked for through request.getfixturevalue
+            job = Background(args + ["--out", "{folder}"], str(tmp_path_factory.mktemp("now")))
+            job.run()
+        proc = job.wait()
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        run, = os.listdir(job.folder)
+        dirs.append(os.path.join(job.folder, run))
+    return dirs
 
 
 def read_eval(run_dir):
@@ -1529,7 +1585,7 @@ def exit_lines(main, argv, capsys):
 
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory):
-    return tiny_run(tmp_path_factory.mktemp("first"))
+    return background_runs("first_run", tmp_path_factory)[0]
 
 
 def test_run_writes_its_files(first_run):
@@ -2032,9 +2088,7 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
 
 @pytest.fixture(scope="module")
 def checkpointed_runs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ckpt")
-    short = ["--total-steps", "800"]
-    return tiny_run(root / "a", *short), tiny_run(root / "b", *short, "--hidden", "8,8")
+    return tuple(background_runs("checkpointed_runs", tmp_path_factory))
 
 
 @pytest.mark.parametrize("damage, message", [
@@ -2635,14 +2689,12 @@ def test_distillation_is_handed_the_rolled_out_offspring_and_their_returns(tmp_p
 
 @pytest.fixture(scope="module")
 def td3_run(tmp_path_factory):
-    return td3_baseline.main(["--total-steps", "1500", "--start-steps", "500", "--eval-every", "500",
-                              "--eval-episodes", "2", "--hidden", "16,16", "--batch-size", "16",
-                              "--max-episode-steps", "200", "--threads", "1", "--out", str(tmp_path_factory.mktemp("td3"))])
+    return background_runs("td3_run", tmp_path_factory)[0]
 
 
 @pytest.fixture(scope="module")
 def ensemble_run(tmp_path_factory):
-    return tiny_run(tmp_path_factory.mktemp("ensemble"), "--ensemble")
+    return background_runs("ensemble_run", tmp_path_factory)[0]
 
 
 def test_td3_baseline_end_to_end(td3_run):
