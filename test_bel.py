@@ -1502,7 +1502,11 @@ class Background:
             self.proc = subprocess.Popen(self.argv, cwd=HERE, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                          text=True)
             os.setpriority(os.PRIO_PROCESS, self.proc.pid, 19)
-            out, err = self.proc.communicate(timeout=600)
+            try:
+                out, err = self.proc.communicate(timeout=600)
+            except subprocess.TimeoutExpired:  # its test fails on the exit code, with what it printed
+                self.proc.kill()
+                out, err = self.proc.communicate()
             self.result = subprocess.CompletedProcess(self.argv, self.proc.returncode, out, err)
         finally:
             self.done.set()
