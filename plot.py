@@ -86,6 +86,9 @@ def format_hours(seconds):
 def config_problem(cfg):
     """What plot.py cannot read in a run's config.json, or None: each key it reads must hold what the
     training scripts write there."""
+    def text(x):
+        return isinstance(x, str)
+
     def number(x):
         return type(x) in (int, float)
 
@@ -94,17 +97,18 @@ def config_problem(cfg):
 
     def commit(c, known=True):  # a resume's entry names no commit where git was not there
         return isinstance(c, dict) and (not known and "commit" not in c or
-                                        isinstance(c.get("commit"), str) and type(c.get("dirty")) is bool)
+                                        text(c.get("commit")) and type(c.get("dirty")) is bool)
 
-    needed = {"env": (lambda x: isinstance(x, str), "a string"), "seed": (count, "a whole number >= 0"),
+    needed = {"env": (text, "a string"), "seed": (count, "a whole number >= 0"),
               "eval_every": (lambda x: count(x, 1), "a whole number >= 1")}
-    optional = {"algo": (lambda x: isinstance(x, str), "a string"), "total_steps": (lambda x: count(x, 1), "a whole number >= 1"),
-                "matmul": (lambda x: isinstance(x, str), "a string"), "git": (commit, "a commit and whether it was dirty"),
-                "resumed_with": (lambda x: isinstance(x, list) and all(commit(c, known=False) for c in x), "a list of commits")}
+    optional = {"algo": (text, "a string"), "total_steps": (lambda x: count(x, 1), "a whole number >= 1"),
+                "matmul": (text, "a string"), "git": (commit, "a commit and whether it was dirty"),
+                "resumed_with": (lambda x: isinstance(x, list) and all(commit(c, known=False) for c in x),
+                                 "a list of commits")}
     if cfg.get("algo", "bel") == "bel":
         needed.update({"alpha": (number, "a number"), "brp_max_delta": (number, "a number"),
-                       "recombine": (lambda x: isinstance(x, str), "a string")})
-        optional["brp_step"] = (lambda x: isinstance(x, str), "a string")
+                       "recombine": (text, "a string")})
+        optional["brp_step"] = (text, "a string")
     missing = [k for k in needed if k not in cfg]
     if missing:
         return f"has no {', '.join(missing)}"

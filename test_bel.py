@@ -1927,7 +1927,8 @@ def test_full_disk_is_one_line_exit_1_and_resume_finishes_the_run(name, first_ru
     monkeypatch.undo()
     bel.main(["--resume", run_dir])
     evals = read_rows(run_dir, "eval.csv")
-    assert int(evals[-1]["steps"]) == 800 and evals == [r for r in read_rows(first_run, "eval.csv") if int(r["steps"]) <= 800]
+    assert int(evals[-1]["steps"]) == 800
+    assert evals == [r for r in read_rows(first_run, "eval.csv") if int(r["steps"]) <= 800]
     population = read_rows(run_dir, "population.csv")  # the tell at 800 steps writes generation 0's rows
     assert population and population == [r for r in read_rows(first_run, "population.csv") if int(r["generation"]) == 0]
 
@@ -2969,6 +2970,11 @@ def test_plot_leaves_out_a_run_before_its_first_evaluation(first_run, tmp_path, 
     assert code == "plot.py: error: cannot write " + str(tmp_path / "file" / "sub") + "/results.md (Not a directory); give another --out"
 
 
+def config_with(**change):
+    """A damage: config.json's text with `change` made."""
+    return lambda text: json.dumps({**json.loads(text), **change})
+
+
 def last_cell(text, k, value):
     """A CSV's text with the k-th field of its last row replaced."""
     lines = text.splitlines()
@@ -2989,17 +2995,15 @@ def last_cell(text, k, value):
     ("eval.csv", lambda text: text.rstrip("\n").rsplit(",", 1)[0] + "\n", "eval.csv line 5 has fewer fields"),
     ("generations.csv", lambda text: last_cell(text, 2, "oops"), "generations.csv line 4: center_max_w1 is 'oops'"),
     ("population.csv", lambda text: last_cell(text, 2, ""), "population.csv line 7: brp_target is ''"),
-    *[("config.json", lambda text, change=change: json.dumps({**json.loads(text), **change}), message) for change, message in [
-        ({"eval_every": 0}, "config.json has eval_every 0, where the run wrote a whole number >= 1"),
-        ({"eval_every": "400"}, 'config.json has eval_every "400", where'),
-        ({"seed": [0]}, "config.json has seed [0], where the run wrote a whole number >= 0"),
-        ({"seed": True}, "config.json has seed true, where"),
-        ({"algo": 3}, "config.json has algo 3, where the run wrote a string"),
-        ({"alpha": "0.5"}, 'config.json has alpha "0.5", where the run wrote a number'),
-        ({"git": None}, "config.json has git null, where the run wrote a commit and whether it was dirty"),
-        ({"resumed_with": "abc"}, 'config.json has resumed_with "abc", where the run wrote a list of commits'),
-        ({"resumed_with": [{"commit": 5, "dirty": False}]}, "config.json has resumed_with"),
-    ]],
+    ("config.json", config_with(eval_every=0), "config.json has eval_every 0, where the run wrote a whole number >= 1"),
+    ("config.json", config_with(eval_every="400"), 'config.json has eval_every "400", where'),
+    ("config.json", config_with(seed=[0]), "config.json has seed [0], where the run wrote a whole number >= 0"),
+    ("config.json", config_with(seed=True), "config.json has seed true, where"),
+    ("config.json", config_with(algo=3), "config.json has algo 3, where the run wrote a string"),
+    ("config.json", config_with(alpha="0.5"), 'config.json has alpha "0.5", where the run wrote a number'),
+    ("config.json", config_with(git=None), "config.json has git null, where the run wrote a commit and whether it was dirty"),
+    ("config.json", config_with(resumed_with="abc"), 'config.json has resumed_with "abc", where the run wrote a list of'),
+    ("config.json", config_with(resumed_with=[{"commit": 5, "dirty": False}]), "config.json has resumed_with"),
 ])
 def test_plot_of_a_damaged_run_folder_is_one_line(first_run, name, damage, message, tmp_path, capsys):
     """A run folder whose files do not read as a run's (noise, a cell that is not a number or emptied, a
@@ -3571,7 +3575,7 @@ def bf16_run(tmp_path_factory):
     for module, name in [(td3.TD3, "update"), (bel, "brp"), (bel, "sensitivity"), (bel, "divergence"),
                          (bel, "recombine"), (bel, "rollout"), (plumbing, "evaluate")]:
         patch.setattr(module, name, spy(seen, name, getattr(module, name)))
-    again = tmp_path_factory.mktemp("bf16-again") / "run"  # the same run in another process, meanwhile on the other core
+    again = tmp_path_factory.mktemp("bf16-again") / "run"  # the same run in another process, on the other core
     proc = subprocess.Popen([sys.executable, "bel.py", *TINY, "--matmul", "bf16", "--run-dir", str(again)], cwd=HERE,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     before, err = precision(), io.StringIO()
