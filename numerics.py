@@ -16,6 +16,8 @@ config.json (bel.py's with eq. 8 against its center). A CPU without bf16 matrix 
 way, slower, and may sum in another order.
 """
 import copy
+import json
+import math
 import os
 import statistics
 
@@ -38,6 +40,10 @@ def load_state(run_dir):
     except Exception as e:
         raise plumbing.UsageError(f"cannot read a learner from {path} ({type(e).__name__}: {e}); give a run folder "
                                   "of td3_baseline.py or bel.py with a checkpoint, or make one with --make-state") from None
+    problem = settings_problem(cfg)
+    if problem:
+        raise plumbing.UsageError(f"{run_dir}/config.json has {problem}; give a folder written by td3_baseline.py or "
+                                  "bel.py as it left it")
     try:  # a config.json and checkpoint that read but do not fit together (a hand-edited or older folder)
         rebuild(cfg, ckpt, "fp32")
     except (AttributeError, IndexError, KeyError, RuntimeError, TypeError, ValueError) as e:
@@ -45,6 +51,27 @@ def load_state(run_dir):
         raise plumbing.UsageError(f"{run_dir}'s config.json and checkpoint.pt do not make a learner ({type(e).__name__} "
                                   f"{detail}); give a folder written by td3_baseline.py or bel.py as it left it") from None
     return cfg, ckpt
+
+
+def settings_problem(cfg):
+    """The first setting the learner's updates read from config.json that is not of the kind a run
+    writes there, or None (the learner's sizes and bounds are checked by building it)."""
+    def whole(x):
+        return type(x) is int and x >= 1
+
+    def between(low, high, open_low=False):
+        return lambda x: type(x) in (int, float) and (low < x if open_low else low <= x) and x <= high
+
+    rules = {"batch_size": (whole, "a whole number >= 1"), "policy_delay": (whole, "a whole number >= 1"),
+             "n_offspring": (whole, "a whole number >= 1"), "lr": (between(0, math.inf, True), "a number > 0"),
+             "gamma": (between(0, 1), "a number in [0, 1]"), "tau": (between(0, 1), "a number in [0, 1]")}
+    if cfg.get("algo") == "bel":
+        rules.update({"sigma": (between(0, math.inf, True), "a number > 0"),
+                      "alpha": (between(0, math.inf), "a number >= 0")})
+    for key, (ok, what) in rules.items():
+        if key in cfg and not ok(cfg[key]):
+            return f"{key} {json.dumps(cfg[key])}, where a run writes {what}"
+    return None
 
 
 def replay_buffer(cfg, ckpt):

@@ -3719,15 +3719,28 @@ def test_bench_precision_and_numerics_run_on_a_saved_state(first_run, capsys):
     ("numerics", ["--updates", "0"], "--updates must be at least 1, got 0"),
     ("numerics", ["hand-edited"], "config.json and checkpoint.pt do not make a learner (KeyError 'noise_in_action_units')"),
     ("numerics", ["--make-state"], "exists: give a new folder, or use it with --state"),
+    *[("numerics", [change], message) for change, message in [
+        ({"batch_size": 0}, "config.json has batch_size 0, where a run writes a whole number >= 1"),
+        ({"batch_size": "16"}, 'config.json has batch_size "16", where'),
+        ({"policy_delay": 0}, "config.json has policy_delay 0, where a run writes a whole number >= 1"),
+        ({"sigma": 0}, "config.json has sigma 0, where a run writes a number > 0"),
+        ({"sigma": "0.2"}, 'config.json has sigma "0.2", where'),
+        ({"tau": 2}, "config.json has tau 2, where a run writes a number in [0, 1]"),
+    ]],
 ])
 def test_bench_and_numerics_bad_input_is_one_line_and_exit_2(script, argv, message, first_run, tmp_path, capsys):
+    """Bad options, and a config.json that reads but lacks what the learner is built from or holds a
+    setting of another kind than a run writes: one line, exit 2 (not a traceback in the first update)."""
     import bench
     import numerics
-    if argv == ["hand-edited"]:  # a config.json that reads but lacks what the learner is built from
+    if argv == ["hand-edited"] or isinstance(argv[0], dict):
         run_dir = tmp_path / "run"
         shutil.copytree(first_run, run_dir)
         cfg = json.load(open(run_dir / "config.json"))
-        del cfg["noise_in_action_units"]
+        if argv == ["hand-edited"]:
+            del cfg["noise_in_action_units"]
+        else:
+            cfg.update(argv[0])
         json.dump(cfg, open(run_dir / "config.json", "w"))
         argv = ["--state", str(run_dir)]
     elif argv == ["--make-state"]:
