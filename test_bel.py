@@ -1482,6 +1482,7 @@ def tiny_run(tmp_path, *extra):
 # gets its `python ARGS...` as the fixture `finished`; "{folder}" in ARGS is an empty folder of its
 # own. RUNS are the runs of the fixtures named there, each in --out {folder}.
 RUNS = {"first_run": [["bel.py", *TINY]],
+        "seed1_run": [["bel.py", *TINY, "--seed", "1"]],
         "ensemble_run": [["bel.py", *TINY, "--ensemble"]],
         "checkpointed_runs": [["bel.py", *TINY, "--total-steps", "800"],
                               ["bel.py", *TINY, "--total-steps", "800", "--hidden", "8,8"]],
@@ -1590,6 +1591,12 @@ def exit_lines(main, argv, capsys):
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory):
     return background_runs("first_run", tmp_path_factory)[0]
+
+
+@pytest.fixture(scope="module")
+def seed1_run(tmp_path_factory):
+    """first_run's settings with --seed 1."""
+    return background_runs("seed1_run", tmp_path_factory)[0]
 
 
 def test_run_writes_its_files(first_run):
@@ -1766,18 +1773,17 @@ def test_help_shows_every_default(script):
 
 
 @pytest.mark.script("-c", f"import bel; bel.HELDOUT_STATES = 300; bel.main({TINY + ['--run-dir', '{folder}/again']!r})")
-def test_same_seed_same_run(finished, first_run, tmp_path):
+def test_same_seed_same_run(finished, first_run, seed1_run):
     """Same seed, same CPU, one thread: a second run, in another process, gives identical evaluation
     returns, also when its diagnostics measure BRP's divergence on another number of held-out states
     (they have their own random stream, so what is logged changes no run)."""
-    other = tiny_run(tmp_path / "other", "--seed", "1")
     proc, folder = finished
     assert proc.returncode == 0, proc.stderr[-2000:]
     again = os.path.join(folder, "again")
     assert [r["return_mean"] for r in read_eval(again)] == [r["return_mean"] for r in read_eval(first_run)]
     heldout = [[r["brp_divergence_heldout"] for r in read_rows(d, "population.csv")] for d in (again, first_run)]
     assert heldout[0] != heldout[1]
-    assert [r["return_mean"] for r in read_eval(other)] != [r["return_mean"] for r in read_eval(first_run)]
+    assert [r["return_mean"] for r in read_eval(seed1_run)] != [r["return_mean"] for r in read_eval(first_run)]
 
 
 def subnormals_after(setup):
@@ -2894,26 +2900,25 @@ def test_play_prints_the_center_returns(first_run, capsys):
     assert f"{total:.1f}" == f"{returns[0]:.1f}"
 
 
-def test_plot_groups_runs_and_tables_final_and_best(first_run, tmp_path):
+def test_plot_groups_runs_and_tables_final_and_best(first_run, seed1_run, tmp_path):
     """plot.py: one table row per (env, algorithm) with final and best returns as mean +- std over
     seeds, computed here by hand from eval.csv; PNGs when matplotlib is there, else a clear message."""
     import plot
-    seed1 = tiny_run(tmp_path, "--seed", "1")
     out = tmp_path / "plots"
     try:
-        plot.main([first_run, seed1, "--out", str(out)])
+        plot.main([first_run, seed1_run, "--out", str(out)])
         has_mpl = True
     except SystemExit as e:
         assert e.code == 1
         has_mpl = False
     table = (out / "results.md").read_text().splitlines()
     assert len(table) == 3 and "| HalfCheetah-v4 | bel | 0-1 |" in table[2]
-    runs = [[float(r["return_mean"]) for r in read_eval(d)] for d in (first_run, seed1)]
+    runs = [[float(r["return_mean"]) for r in read_eval(d)] for d in (first_run, seed1_run)]
     final, best = np.array([r[-1] for r in runs]), np.array([max(r) for r in runs])
     cells = [c.strip() for c in table[2].split("|")[1:-1]]
     assert cells[4:7] == [f"{final.mean():.1f} ± {final.std():.1f}", f"{best.mean():.1f} ± {best.std():.1f}",
                           f"{final[0]:.1f} / {final[1]:.1f}"]
-    minutes = np.mean([float(read_eval(d)[-1]["wall_time"]) for d in (first_run, seed1)]) / 60
+    minutes = np.mean([float(read_eval(d)[-1]["wall_time"]) for d in (first_run, seed1_run)]) / 60
     head = git_in(HERE, "rev-parse", "HEAD").stdout.strip()[:7]
     dirty = "+dirty" if git_in(HERE, "status", "--porcelain", "--untracked-files=no").stdout.strip() else ""
     assert cells[7] == f"{minutes:.0f} min" and cells[8] == (head + dirty if head else "not recorded")
