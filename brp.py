@@ -93,7 +93,8 @@ def step_scale(sens: torch.Tensor, step: str = "authors", n_states: int = 256) -
     authors  1 / (0.1 n_states Sens + 1), the authors' code (25.6 Sens + 1 on their 256 states): the
              step of an insensitive parameter is capped
     floor    1 / max(Sens, 0.01), and 1 where Sens = 0: SM-G-SUM's floor in PDERL's safe mutation
-    literal  1 / Sens, eq. 6 as printed (0 where Sens = 0, which cannot move the actions anyway)
+    literal  1 / Sens, eq. 6 as printed, and 0 where Sens = 0: eq. 6 gives such a parameter no finite
+             step (a unit dead on these states has Sens = 0, yet a large step can switch it on)
     """
     if step == "authors":
         return 1 / (AUTHORS_SCALE_PER_STATE * n_states * sens + 1)

@@ -74,11 +74,11 @@ wait "$two" || failed=1
 # alone on both threads (its lone learner 1.29x faster on 2).
 bf16=$(clone 000f3fb)
 e="--envs HalfCheetah-v4 --matmul bf16 --out $out/halfcheetah-256-1m-bf16 $every"
-# Without bf16 matrix units autocast's bf16 update is the slower one (0.13x fp32's at 256-256 on an AVX2 EPYC,
+# Without bf16 matrix units autocast's bf16 update is the slower one (0.05-0.13x fp32's at 256-256 on AVX2 EPYCs,
 # bench.py --precision): a 1M run would take weeks there, so e waits for a CPU that has them.
 (cd "$bf16" && python -c "import plumbing, sys; sys.exit(not plumbing.cpu_bf16())") \
     || { echo "$(date -u '+%F %T') no bf16 matrix units on this CPU (no amx_bf16 or avx512_bf16): e's bf16 runs would go at" \
-              "a tenth of fp32's speed here, so they wait for a CPU with them; run this command again there"; exit 1; }
+              "a tenth of fp32's speed or less here, so they wait for a CPU with them; run this command again there"; exit 1; }
 td3() { (cd "$bf16" && python sweep.py --seeds "$1" --algos td3 --threads 2 $e); }
 e_seed() {  # e_seed SEED: bel beside td3-ensemble (1 thread each), then td3 on both threads
     (cd "$bf16" && python sweep.py --seeds "$1" --algos bel --threads 1 $e) & one=$!

@@ -3194,6 +3194,22 @@ def test_readme_screens_table_is_plot_until_300k_of_the_committed_runs():
         assert row in readme, row
 
 
+def test_results_readme_weights_table_is_what_its_command_prints():
+    """results/README.md's table of the committed centers' largest |w| per layer: its own command,
+    run as written, prints every row of it, and the table names every center of its seven folders."""
+    import glob
+    text = open(os.path.join(HERE, "results", "README.md")).read()
+    command = text[text.index("The rows (with the other 28's) are printed by"):].split("```bash\n", 1)[1].split("\n```")[0]
+    proc = subprocess.run(["bash", "-c", command], cwd=HERE, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    printed = proc.stdout.splitlines()
+    assert len(printed) == len(glob.glob(os.path.join(HERE, "results", "*", "*__*", "center.pt")))
+    header = "| run | layer 1 | layer 2 | output layer | output weights above 10 |\n|---|---|---|---|---|\n"
+    rows = text[text.index(header) + len(header):].split("\n\n")[0].splitlines()
+    folders = ("halfcheetah-64-100k", "halfcheetah-64-1m", "halfcheetah-256-1m", "walker2d-64-1m", "figure3a", "figure3bc",
+               "control-50k")
+    assert rows == sorted(r for r in printed if r.split("/")[0][3:] in folders)
+
 def github_anchors(text):
     """The ids GitHub gives a markdown file's headings: lower case, punctuation but - dropped, spaces
     as -, and -1, -2, ... after a heading's second, third, ... occurrence."""
