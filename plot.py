@@ -327,14 +327,15 @@ def main(argv=None):
         usage_error(f"{twice[0]} is given twice: each run counts once")
     if args.until is not None and args.until <= 0:
         usage_error(f"--until must be a positive number of env steps, got {args.until}")
-    runs, weights_only = [], [load_run(path) for path in args.weights_also]  # all read before any file is written
-    for run in (load_run(path, args.until) for path in args.runs):
-        if len(run["returns"]):
-            runs.append(run)
-        else:  # a run still before its first evaluation
-            print(f"plot.py: {run['path']} has no evaluation yet; left out", file=sys.stderr)
+    weights_only = [load_run(path) for path in args.weights_also]  # all read before any file is written
+    loaded = [load_run(path, args.until) for path in args.runs]
+    runs = [run for run in loaded if len(run["returns"])]  # not those still before their first evaluation
     if not runs:
-        usage_error("none of the runs has an evaluation yet")
+        usage_error(f"none of the {len(loaded)} runs has an evaluation yet" if len(loaded) > 1 else
+                    f"{loaded[0]['path']} has no evaluation yet")
+    for run in loaded:
+        if not len(run["returns"]):
+            print(f"plot.py: {run['path']} has no evaluation yet; left out", file=sys.stderr)
     groups = group_runs(runs)
     text = table(groups)
     try:

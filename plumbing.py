@@ -424,13 +424,17 @@ def load_center(run_dir):
     cfg = load_config(run_dir)
     limit = cfg.get("max_episode_steps")
     try:
-        actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"])
-        ok = isinstance(cfg["env"], str) and (limit is None or type(limit) is int and limit >= 1)
+        ok = (isinstance(cfg["env"], str) and (limit is None or type(limit) is int and limit >= 1)
+              and all(type(cfg[k]) is int and cfg[k] >= 1 for k in ("obs_dim", "act_dim")))
+        actor = Actor(cfg["obs_dim"], cfg["act_dim"], cfg["action_low"], cfg["action_high"], cfg["hidden"]) if ok else None
     except Exception:  # a key missing, or a value of another type or shape
         ok = False
     if ok:
         env = make_env(cfg["env"])
-        ok = env.observation_space.shape[0] == cfg["obs_dim"] and env.action_space.shape[0] == cfg["act_dim"]
+        space = env.action_space
+        ok = (env.observation_space.shape == (cfg["obs_dim"],) and space.shape == (cfg["act_dim"],)
+              and np.array_equal(np.float32(cfg["action_low"]), space.low)
+              and np.array_equal(np.float32(cfg["action_high"]), space.high))
         env.close()
     if not ok:
         raise UsageError(f"{run_dir}/config.json does not describe the center policy and its env (env, max_episode_steps, "

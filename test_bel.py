@@ -31,6 +31,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -2292,12 +2293,14 @@ def test_a_damaged_center_is_one_line_for_play_and_bench(first_run, content, tmp
 
 
 @pytest.mark.parametrize("change", [{"obs_dim": None}, {"hidden": "abc"}, {"action_low": "abc"}, {"env": 5},
-                                    {"max_episode_steps": "abc"}, {"max_episode_steps": 0}, {"env": "Hopper-v4"}],
+                                    {"max_episode_steps": "abc"}, {"max_episode_steps": 0}, {"env": "Hopper-v4"},
+                                    {"obs_dim": 0}, {"act_dim": 6.0}, {"action_high": [0.5] * 6}],
                          ids=["no obs_dim", "hidden a string", "action_low a string", "env a number", "limit a string",
-                              "limit 0", "another env's sizes"])
+                              "limit 0", "another env's sizes", "obs_dim 0", "act_dim a float", "other bounds"])
 def test_a_damaged_config_is_one_line_for_play_and_bench(first_run, change, tmp_path, capsys):
-    """A config.json without a policy field, or with one of another type or shape: bel.py --play and
-    bench.py --brp name config.json in one line, exit code 2 (not a traceback from the Actor or gymnasium)."""
+    """A config.json without a policy field, or with one of another type or shape, or action bounds
+    other than its env's: bel.py --play and bench.py --brp name config.json in one line, exit code 2
+    (not a traceback or a warning from the Actor or gymnasium)."""
     import bench
     run_dir = tmp_path / "run"
     shutil.copytree(first_run, run_dir)
@@ -2305,8 +2308,11 @@ def test_a_damaged_config_is_one_line_for_play_and_bench(first_run, change, tmp_
     cfg.update(change)
     json.dump({k: v for k, v in cfg.items() if v is not None}, open(run_dir / "config.json", "w"))
     for main, argv in [(bel.main, ["--play", str(run_dir), "--episodes", "1"]), (bench.main, ["--brp", str(run_dir)])]:
-        code, err = exit_lines(main, argv, capsys)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            code, err = exit_lines(main, argv, capsys)
         assert code == 2 and len(err) == 1 and f"{run_dir}/config.json does not describe the center policy" in err[0], err
+        assert not [w for w in caught if "out of date" not in str(w.message)], [str(w.message) for w in caught]
 
 
 def test_memory_run_out_is_one_line_and_exit_1(capsys):
@@ -2953,7 +2959,7 @@ def test_plot_until_reads_a_run_as_it_stood_then(first_run, tmp_path):
 
 def test_plot_leaves_out_a_run_before_its_first_evaluation(first_run, tmp_path, capsys):
     """A run folder whose eval.csv has its header alone: left out with a note, the table made of the
-    others; with no other run, one line and exit 2. An --out it cannot write: one line."""
+    others; with no other run, one line alone and exit 2. An --out it cannot write: one line."""
     import plot
     young = tmp_path / "young"
     shutil.copytree(first_run, young)
@@ -2969,7 +2975,10 @@ def test_plot_leaves_out_a_run_before_its_first_evaluation(first_run, tmp_path, 
     rows = [r for r in out.out.splitlines() if r.startswith("| HalfCheetah-v4")]
     assert len(rows) == 1 and f"{float(read_eval(first_run)[-1]['return_mean']):.1f} ± 0.0" in rows[0]
     code, err = exit_lines(plot.main, [str(young), "--out", str(tmp_path / "out")], capsys)
-    assert code == 2 and err[-1] == "plot.py: error: none of the runs has an evaluation yet"
+    assert code == 2 and err == [f"plot.py: error: {young} has no evaluation yet"]
+    shutil.copytree(young, tmp_path / "young2")
+    code, err = exit_lines(plot.main, [str(young), str(tmp_path / "young2"), "--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and err == ["plot.py: error: none of the 2 runs has an evaluation yet"]
     (tmp_path / "file").write_text("")
     code, err = exit_lines(plot.main, [first_run, "--out", str(tmp_path / "file" / "sub")], capsys)
     assert code == "plot.py: error: cannot write " + str(tmp_path / "file" / "sub") + "/results.md (Not a directory); give another --out"
