@@ -10,12 +10,12 @@ own flag wins over the same run option (bel-no-btt keeps --alpha 0 beside --alph
 
 Each job's folder is OUT/<env>__<algo>__seed<seed> (no timestamp). Calling the same command again
 skips the finished runs, resumes the others from their checkpoints and starts afresh those killed
-before their first checkpoint; a folder that holds a run of other settings stops it, with one line,
-before any job starts. A SLURM job that is preempted or reaches its time limit requeues itself
-and resumes (submitit's checkpointing). With the local executor the sweep waits for its jobs,
-then runs plot.py: OUT/results.md and the PNGs, and exits 1 if a job failed; Ctrl-C there stops
-each running job after its iteration with a checkpoint, as for one run, and a second Ctrl-C quits
-at once. With SLURM it submits and returns; call it again once the jobs are done for the table.
+before their first checkpoint (with a line where it had evaluations); a folder that holds a run of
+other settings stops it, with one line, before any job starts. A SLURM job that is preempted or
+reaches its time limit requeues itself and resumes (submitit's checkpointing). With the local
+executor the sweep waits for its jobs, then runs plot.py: OUT/results.md and the PNGs, and exits 1
+if a job failed; Ctrl-C there stops each running job after its iteration with a checkpoint, as for
+one run, and a second Ctrl-C quits at once. With SLURM it submits and returns; call it again once the jobs are done for the table.
 A run folder is used by one process at a time: a second sweep over the same folders stops each
 job it starts with one line.
 """
@@ -115,6 +115,8 @@ def parse_args(argv=None):
     for job in jobs(args):
         if status(job.run_dir) != "new":
             check_settings(job)
+        if status(job.run_dir) == "restart":
+            print(f"{job.run_dir} holds evaluations but no checkpoint.pt: it starts over", file=sys.stderr, flush=True)
     # Each new run's own checks (ranges, --device) before any job starts; with SLURM each job makes them where
     # it runs. Their warnings are printed once, not once per run.
     if args.cluster == "local":
@@ -165,8 +167,8 @@ class Job:
         try:
             if state == "resume":
                 module.main(["--resume", self.run_dir])
-            elif state == "new":
-                if os.path.exists(self.run_dir):  # killed before its first checkpoint: nothing in it to keep
+            elif state in ("new", "restart"):
+                if os.path.exists(self.run_dir):  # no checkpoint to continue from; the grid checked its settings
                     fd = lock_run_dir(self.run_dir)  # refused if a live run is writing it
                     if fd is not None:
                         os.close(fd)
@@ -184,19 +186,24 @@ class Job:
 
 
 def status(run_dir):
-    """'done' (its last evaluation reached --total-steps), 'resume' (a checkpoint) or 'new'."""
+    """'done' (its last evaluation reached --total-steps), 'resume' (a checkpoint), 'restart' (evaluations
+    but no checkpoint: a run of these settings starts over) or 'new' (no folder, or one killed before
+    its first evaluation)."""
     import csv
     import json
+    rows = []
     try:
-        with open(os.path.join(run_dir, "config.json")) as f:
-            total = json.load(f)["total_steps"]
         with open(os.path.join(run_dir, "eval.csv")) as f:
             rows = list(csv.DictReader(f))
+        with open(os.path.join(run_dir, "config.json")) as f:
+            total = json.load(f)["total_steps"]
         if rows and int(rows[-1]["steps"]) >= total:
             return "done"
     except (OSError, ValueError, KeyError, TypeError):
         pass
-    return "resume" if os.path.exists(os.path.join(run_dir, "checkpoint.pt")) else "new"
+    if os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
+        return "resume"
+    return "restart" if rows else "new"
 
 
 def jobs(args):

@@ -3444,12 +3444,14 @@ def test_ctrl_c_in_a_local_sweep_stops_each_job_safely(tmp_path):
     assert "Ctrl-C: stopping after this iteration with a checkpoint" in job_out and "stopped at " in job_out, job_out
 
 
-def test_sweep_starts_afresh_a_job_killed_before_its_first_checkpoint(tmp_path):
-    """A job killed with kill -9 after its config.json and before its first checkpoint: the same
-    job again starts the folder afresh (no refusal of the folder) and ends as a run never killed."""
+def test_sweep_starts_afresh_a_job_killed_before_its_first_checkpoint(tmp_path, capsys):
+    """A job killed with kill -9 after its first evaluation and before its first checkpoint: a grid of
+    other settings stops with one line and leaves the folder as it was; the same grid says the run
+    starts over, and the job again ends as a run never killed."""
     import sweep
-    args = sweep.parse_args(["--envs", "HalfCheetah-v4", "--seeds", "0", "--algos", "bel", "--out",
-                             str(tmp_path / "sweep"), *SWEEP_RUN[:-4], *SWEEP_RUN[-2:]])
+    grid = ["--envs", "HalfCheetah-v4", "--seeds", "0", "--algos", "bel", "--out", str(tmp_path / "sweep"),
+            *SWEEP_RUN[:-4], *SWEEP_RUN[-2:]]
+    args = sweep.parse_args(grid)
     job = next(sweep.jobs(args))
     kill = ("import os, signal, plumbing, sweep; "
             "plumbing.Run.save_checkpoint = lambda *a: os.kill(os.getpid(), signal.SIGKILL); "
@@ -3460,7 +3462,16 @@ def test_sweep_starts_afresh_a_job_killed_before_its_first_checkpoint(tmp_path):
     err = proc.communicate(timeout=120)[1]
     assert proc.returncode == -signal.SIGKILL, err[-2000:]
     assert os.path.exists(os.path.join(job.run_dir, "config.json"))
-    assert not os.path.exists(os.path.join(job.run_dir, "checkpoint.pt")) and sweep.status(job.run_dir) == "new"
+    assert not os.path.exists(os.path.join(job.run_dir, "checkpoint.pt")) and sweep.status(job.run_dir) == "restart"
+    evaluated = read_rows(job.run_dir, "eval.csv")
+    assert evaluated
+    capsys.readouterr()
+    code, err = exit_lines(sweep.main, grid + ["--lr", "0.002"], capsys)
+    assert code == 2 and err == [f"sweep.py: error: {job.run_dir} holds a run with --lr 0.001, where this grid gives "
+                                 "--lr 0.002: give another --out, or the run's settings"]
+    assert read_rows(job.run_dir, "eval.csv") == evaluated
+    sweep.parse_args(grid)
+    assert capsys.readouterr().err.splitlines() == [f"{job.run_dir} holds evaluations but no checkpoint.pt: it starts over"]
     job()
     assert sweep.status(job.run_dir) == "done"
     for name in ("eval.csv", "population.csv"):
