@@ -211,14 +211,16 @@ def curve(runs):
 
 def table(groups):
     """Markdown: each group's seeds, final (last evaluation) and best returns, mean +- std over seeds
-    (ddof 0), each seed's final in seed order, the mean wall time per run, and the commits behind it."""
+    (ddof 0), each seed's final in seed order, the mean wall time per run, and the commits behind it.
+    Seeds whose last evaluations lie at different env steps (a run under way) show the range there."""
     lines = ["| env | algorithm | seeds | env steps | final return | best return | final per seed | "
              "wall time per run | code |", "|---|---|---|---|---|---|---|---|---|"]
     for (env, algo), runs in groups.items():
         runs = sorted(runs, key=lambda r: r["seed"])
         final = np.array([r["returns"][-1] for r in runs])
         best = np.array([r["returns"].max() for r in runs])
-        steps = min(int(r["steps"][-1]) for r in runs)
+        last = sorted({int(r["steps"][-1]) for r in runs})
+        steps = f"{last[0]}-{last[-1]}" if len(last) > 1 else last[0]
         commits = list(dict.fromkeys(c for r in runs for c in r["code"])) or ["not recorded"]
         seeds = format_seeds(r["seed"] for r in runs)
         lines.append(f"| {env} | {algo} | {seeds} | {steps} | {final.mean():.1f} ± {final.std():.1f} | "

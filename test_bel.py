@@ -3072,7 +3072,8 @@ def fake_run(root, seed, steps, returns, wall=600.0, **settings):
 def test_plot_curve_and_table_of_seeds_on_other_grids(tmp_path):
     """Three seeds evaluated at different steps and for different lengths, given out of order: the
     curve is the mean and population std (ddof 0) over seeds at the steps every seed has; the table
-    row's env steps are the shortest seed's, its finals in seed order; a seed of another lr is refused."""
+    row's env steps span the seeds' last evaluations (each seed's final read there), its finals in
+    seed order; a seed of another lr is refused."""
     import statistics
     import plot
     grids = {0: ([100, 200, 300, 400], [1.0, 2.0, 3.0, 4.0]), 1: ([100, 300, 400, 500], [10.0, 30.0, 40.0, 50.0]),
@@ -3086,7 +3087,8 @@ def test_plot_curve_and_table_of_seeds_on_other_grids(tmp_path):
     assert std.tolist() == pytest.approx([statistics.pstdev(at[s]) for s in (100, 300)])
     cells = [c.strip() for c in plot.table(plot.group_runs(runs)).splitlines()[2].split("|")[1:-1]]
     finals = [grids[seed][1][-1] for seed in (0, 1, 2)]
-    assert cells[2:5] == ["0-2", "300", f"{statistics.mean(finals):.1f} ± {statistics.pstdev(finals):.1f}"]
+    last = sorted(grids[seed][0][-1] for seed in (0, 1, 2))
+    assert cells[2:5] == ["0-2", f"{last[0]}-{last[-1]}", f"{statistics.mean(finals):.1f} ± {statistics.pstdev(finals):.1f}"]
     assert cells[6:8] == [" / ".join(f"{x:.1f}" for x in finals), "20 min"]
     other = plot.load_run(fake_run(tmp_path, 3, [100], [0.0], lr=1e-3))
     with pytest.raises(SystemExit, match=r"the td3 runs on Pendulum-v1 differ in lr \(0\.0003, 0\.001\)"):
