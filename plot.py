@@ -11,6 +11,7 @@ markdown table needs nothing beyond numpy; the PNGs need matplotlib (pip install
 import argparse
 import csv
 import json
+import math
 import os
 import sys
 from collections import defaultdict
@@ -23,11 +24,19 @@ def read_csv(path):
         return list(csv.DictReader(f))
 
 
+def finite(text):
+    """A float that the scripts can write: they stop a run at its first NaN or infinite value."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(text)
+    return value
+
+
 # The columns plot.py reads from each of a run's CSVs, and the type each holds (population.csv's are
 # all empty in generation 0, which has no targets).
-COLUMNS = {"eval.csv": {"steps": int, "generation": int, "wall_time": float, "return_mean": float},
-           "population.csv": {"generation": int, "brp_target": float, "brp_divergence": float, "btt_target": float,
-                              "trained_divergence": float},
+COLUMNS = {"eval.csv": {"steps": int, "generation": int, "wall_time": finite, "return_mean": finite},
+           "population.csv": {"generation": int, "brp_target": finite, "brp_divergence": finite, "btt_target": finite,
+                              "trained_divergence": finite},
            "generations.csv": {"generation": int, "env_steps": int}}
 
 
@@ -37,7 +46,7 @@ def read_run_csv(path):
     for i, row in enumerate(rows, start=2):
         if None in row or None in row.values():
             raise ValueError(f"{name} line {i} has {'more' if None in row else 'fewer'} fields than its header")
-        checks = {**COLUMNS[name], **{k: float for k in row if k.startswith("center_max_w")}}
+        checks = {**COLUMNS[name], **{k: finite for k in row if k.startswith("center_max_w")}}
         if name == "population.csv" and all(row.get(c) == "" for c in checks if c != "generation"):
             checks = {"generation": int}
         for column, kind in checks.items():
@@ -355,10 +364,13 @@ def main(argv=None):
         print("plot.py: error: matplotlib is not installed, so no PNGs were drawn (results.md was written); "
               "pip install matplotlib", file=sys.stderr)
         sys.exit(1)
-    plot_curves(plt, groups, os.path.join(args.out, "learning_curves.png"))
-    drew = plot_diversity(plt, [r for r in runs if r["algo"].startswith("bel")], os.path.join(args.out, "diversity.png"))
-    weights = plot_center_weights(plt, runs + weights_only,
-                                  os.path.join(args.out, "center_weights.png"))
+    try:
+        plot_curves(plt, groups, os.path.join(args.out, "learning_curves.png"))
+        drew = plot_diversity(plt, [r for r in runs if r["algo"].startswith("bel")], os.path.join(args.out, "diversity.png"))
+        weights = plot_center_weights(plt, runs + weights_only, os.path.join(args.out, "center_weights.png"))
+    except OSError as e:
+        raise SystemExit(f"plot.py: error: cannot write {e.filename or 'a PNG in ' + args.out} ({e.strerror}); results.md "
+                         "was written; give another --out") from None
     print(f"wrote {args.out}/results.md, learning_curves.png" + (", diversity.png" if drew else "")
           + (", center_weights.png" if weights else ""))
 

@@ -19,6 +19,7 @@ import csv
 import errno
 import functools
 import glob
+import importlib.util
 import io
 import itertools
 import json
@@ -2959,7 +2960,7 @@ def test_plot_until_reads_a_run_as_it_stood_then(first_run, tmp_path):
 
 def test_plot_leaves_out_a_run_before_its_first_evaluation(first_run, tmp_path, capsys):
     """A run folder whose eval.csv has its header alone: left out with a note, the table made of the
-    others; with no other run, one line alone and exit 2. An --out it cannot write: one line."""
+    others; with no other run, one line alone and exit 2. An --out it cannot write (results.md or a PNG): one line."""
     import plot
     young = tmp_path / "young"
     shutil.copytree(first_run, young)
@@ -2982,6 +2983,11 @@ def test_plot_leaves_out_a_run_before_its_first_evaluation(first_run, tmp_path, 
     (tmp_path / "file").write_text("")
     code, err = exit_lines(plot.main, [first_run, "--out", str(tmp_path / "file" / "sub")], capsys)
     assert code == "plot.py: error: cannot write " + str(tmp_path / "file" / "sub") + "/results.md (Not a directory); give another --out"
+    if importlib.util.find_spec("matplotlib"):
+        (tmp_path / "pngs" / "learning_curves.png").mkdir(parents=True)
+        code, err = exit_lines(plot.main, [first_run, "--out", str(tmp_path / "pngs")], capsys)
+        assert code == (f"plot.py: error: cannot write {tmp_path}/pngs/learning_curves.png (Is a directory); results.md "
+                        "was written; give another --out")
 
 
 def config_with(**change):
@@ -3009,6 +3015,8 @@ def last_cell(text, k, value):
     ("eval.csv", lambda text: text.rstrip("\n").rsplit(",", 1)[0] + "\n", "eval.csv line 5 has fewer fields"),
     ("generations.csv", lambda text: last_cell(text, 2, "oops"), "generations.csv line 4: center_max_w1 is 'oops'"),
     ("population.csv", lambda text: last_cell(text, 2, ""), "population.csv line 7: brp_target is ''"),
+    ("eval.csv", lambda text: last_cell(text, 5, "inf"), "eval.csv line 5: return_mean is 'inf'"),
+    ("population.csv", lambda text: last_cell(text, 3, "nan"), "population.csv line 7: brp_divergence is 'nan'"),
     ("config.json", config_with(eval_every=0), "config.json has eval_every 0, where the run wrote a whole number >= 1"),
     ("config.json", config_with(eval_every="400"), 'config.json has eval_every "400", where'),
     ("config.json", config_with(seed=[0]), "config.json has seed [0], where the run wrote a whole number >= 0"),
@@ -3020,8 +3028,8 @@ def last_cell(text, k, value):
     ("config.json", config_with(resumed_with=[{"commit": 5, "dirty": False}]), "config.json has resumed_with"),
 ])
 def test_plot_of_a_damaged_run_folder_is_one_line(first_run, name, damage, message, tmp_path, capsys):
-    """A run folder whose files do not read as a run's (noise, a cell that is not a number or emptied, a
-    cut-off last line, a config.json without what plot.py reads, or with a value of another type): one
+    """A run folder whose files do not read as a run's (noise, a cell that is not a finite number or
+    emptied, a cut-off last line, a config.json without what plot.py reads, or with a value of another type): one
     line naming the folder, before any file is written; a bad option or one run folder given twice:
     one line and exit 2."""
     import plot
