@@ -85,9 +85,18 @@ PLAY_OPTIONS = {"--play", "--episodes", "--video", "--video-steps", "--seed"}  #
 def parse_args(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     args = resume_args(build_parser, argv)
-    extra = sorted({a.split("=")[0] for a in argv if a.startswith("--")} - PLAY_OPTIONS) if args.play else []
+    given = {a.split("=")[0] for a in argv if a.startswith("--")}
+    extra = sorted(given - PLAY_OPTIONS) if args.play else []
     if extra:
         raise UsageError(f"--play takes its settings from RUN_DIR/config.json; drop {', '.join(extra)}")
+    alone = sorted(given & PLAY_OPTIONS - {"--play", "--seed"}) if not args.play else []
+    if alone:
+        raise UsageError(f"{alone[0]} goes with --play RUN_DIR")
+    if "--video-steps" in given and not args.video:
+        raise UsageError("--video-steps goes with --video FILE")
+    if args.video is not None and not os.path.splitext(args.video)[1]:
+        raise UsageError(f"--video needs a file name whose extension names its format, such as out.gif or out.mp4, "
+                         f"got {args.video!r}")
     check_args(args, at_least_1=("n_offspring", "total_steps", "warmup_steps", "eval_every", "eval_episodes",
                                  "batch_size", "buffer_size", "brp_states", "episodes", "video_steps"),
                non_negative=("seed", "brp_max_delta", "btt_max_delta", "alpha", "expl_noise", "policy_noise", "noise_clip"),
@@ -97,8 +106,6 @@ def parse_args(argv=None):
         raise UsageError(f"{args.resume} was made with --device cuda and torch sees no CUDA device here; resume it "
                          "where CUDA is" if args.resume else
                          "--device cuda was asked for but torch sees no CUDA device; use --device cpu")
-    if args.video and not args.play:
-        raise UsageError("--video goes with --play RUN_DIR")
     if not args.play:
         warn_if_nothing_trains(args, "warmup_steps")
     return args
@@ -343,8 +350,10 @@ def play(args):
             import imageio
             env.render()
         except Exception as e:
-            raise UsageError(f"MuJoCo cannot render offscreen here ({type(e).__name__}: {e}); "
-                             "set MUJOCO_GL=egl or MUJOCO_GL=osmesa where that backend is installed") from None
+            mujoco_env = getattr(env.unwrapped, "model", None) is not None
+            raise UsageError(f"{'MuJoCo' if mujoco_env else cfg['env']} cannot render offscreen here ({first_line(e)})"
+                             + ("; set MUJOCO_GL=egl or MUJOCO_GL=osmesa where that backend is installed" if mujoco_env
+                                else "")) from None
     returns = []
     for k in range(args.episodes):
         ret = rollout(env, actor, frames=frames if k == 0 else None, max_frames=args.video_steps)[0]
@@ -356,9 +365,14 @@ def play(args):
         try:
             imageio.mimsave(args.video, frames, **({"duration": 1000 / fps} if args.video.endswith(".gif") else {"fps": fps}))
         except Exception as e:
-            raise UsageError(f"cannot write {args.video} ({type(e).__name__}: {e}); a .gif needs only pillow, "
+            raise UsageError(f"cannot write {args.video} ({first_line(e)}); a .gif needs only pillow, "
                              ".mp4 needs pip install imageio-ffmpeg") from None
         print(f"wrote {args.video} ({len(frames)} frames)")
+
+
+def first_line(e):
+    """An exception as one line: imageio's and gymnasium's messages run over several."""
+    return f"{type(e).__name__}: {(str(e).strip().splitlines() or [''])[0]}"
 
 
 def has_track_camera(env):

@@ -110,9 +110,12 @@ def resume_args(build_parser, argv):
     """Parses argv; with --resume RUN_DIR the settings are RUN_DIR/config.json's, and only
     --threads may be given besides (without it, the thread count the run used: the same run)."""
     args, _ = build_parser().parse_known_args(argv)  # a flag of the other script's: its name below, not argparse's
-    if not args.resume:
-        return build_parser().parse_args(argv)
     given = {a.split("=")[0] for a in argv if a.startswith("--")}
+    if not args.resume:
+        args = build_parser().parse_args(argv)
+        if {"--out", "--run-dir"} <= given:
+            raise UsageError("give --out (the folder for run folders) or --run-dir (the run folder itself), not both")
+        return args
     cfg = load_config(args.resume)
     if "algo" not in cfg:  # every run's config.json names its algo, and so the script that resumes it
         raise UsageError(f"{args.resume}/config.json has no algo, which names the script that resumes the run: "

@@ -1841,6 +1841,35 @@ def test_bad_input_is_one_line_and_exit_2(argv, message, tmp_path, capsys):
     assert not os.listdir(tmp_path)
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--episodes", "3"], "--episodes goes with --play RUN_DIR"),
+    (["--video-steps", "5"], "--video-steps goes with --play RUN_DIR"),
+    (["--video", "out.gif"], "--video goes with --play RUN_DIR"),
+    (["--play", "runs/x", "--video-steps", "5"], "--video-steps goes with --video FILE"),
+    (["--play", "runs/x", "--video", ""], "--video needs a file name whose extension names its format, such as out.gif "
+                                          "or out.mp4, got ''"),
+    (["--play", "runs/x", "--video", "out"], "--video needs a file name whose extension names its format, such as "
+                                             "out.gif or out.mp4, got 'out'"),
+])
+def test_play_options_out_of_place_are_one_line_and_exit_2(argv, message, tmp_path, capsys):
+    """--play's options without --play (which trained a run, ignoring them), --video-steps without --video
+    and a --video without an extension (imageio's warning, then a KeyError): one line, exit code 2."""
+    play = "--play" in argv
+    code, err = exit_lines(bel.main, argv if play else TINY + ["--out", str(tmp_path)] + argv, capsys)
+    assert code == 2 and err == [f"bel.py: error: {message}"]
+    assert not os.listdir(tmp_path)
+
+
+def test_out_and_run_dir_together_are_one_line_and_exit_2(tmp_path, capsys):
+    """--out beside --run-dir (--out was dropped without a word): one line, exit code 2, in both scripts."""
+    short = ["--total-steps", "600", "--max-episode-steps", "100", "--eval-episodes", "1", "--hidden", "8,8", "--threads", "1"]
+    for main in (bel.main, td3_baseline.main):
+        code, err = exit_lines(main, short + ["--out", str(tmp_path / "out"), "--run-dir", str(tmp_path / "run")], capsys)
+        assert code == 2 and err == [f"{main.__module__}.py: error: give --out (the folder for run folders) or "
+                                      "--run-dir (the run folder itself), not both"]
+        assert not os.listdir(tmp_path)
+
+
 class SpacesEnv(gym.Env):
     """An env with the observation and action spaces it is given, for make_env's checks."""
 
