@@ -23,6 +23,7 @@ import copy
 import csv
 import os
 import platform
+import signal
 import statistics
 import sys
 import tempfile
@@ -302,11 +303,21 @@ def bench_side_by_side(rows, hidden, batch, n_updates, n=5, matmul="fp32"):
     barrier, results = ctx.Barrier(cores), ctx.Queue()
     procs = [ctx.Process(target=side_by_side_worker, args=(rows, hidden, batch, n_updates, n, matmul, barrier, results))
              for _ in range(cores)]
-    for proc in procs:
-        proc.start()
-    total = sum(results.get() for _ in procs)
-    for proc in procs:
-        proc.join()
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited: a Ctrl-C stops this process, which ends them
+    try:
+        for proc in procs:
+            proc.start()
+    finally:
+        signal.signal(signal.SIGINT, handler)
+    try:
+        total = sum(results.get() for _ in procs)
+    except BaseException:
+        for proc in procs:
+            proc.terminate()
+        raise
+    finally:
+        for proc in procs:
+            proc.join()
     return total
 
 
@@ -508,17 +519,16 @@ def parse_args(argv):
     return args
 
 
-def main(argv=None):
-    args = plumbing.cli("bench.py", parse_args, sys.argv[1:] if argv is None else argv)
+def bench(args):
+    """The mode asked for, or the table of items 1-5."""
     quick, matmul = args.quick, args.matmul
-    plumbing.quiet_known_warnings()
     if args.precision:
         plumbing.set_threads(1)
         return precision(quick)
     if args.scaling:
         return scaling(quick, matmul)
     if args.brp is not None:
-        return plumbing.cli("bench.py", brp_steps, args.brp or BRP_CENTERS, (0.05, 0.1), 5, args.brp_states)
+        return brp_steps(args.brp or BRP_CENTERS, (0.05, 0.1), 5, args.brp_states)
     plumbing.set_threads(1)  # as bel.py does: subnormals flushed to zero before torch starts its threads
     hidden, batch = ((64, 64), 64) if quick else ((256, 256), 256)
     sizes = [(64, 64)] if quick else [(256, 256), (64, 64)]
@@ -569,6 +579,12 @@ def main(argv=None):
           f" {hours(population):.1f} h | |")
     if cuda:
         print(f"| 5. expected 1M-step run at {size} on {torch.cuda.get_device_name()} | {60 * hours(cuda[0]):.0f} min | |")
+
+
+def main(argv=None):
+    args = plumbing.cli("bench.py", parse_args, sys.argv[1:] if argv is None else argv)
+    plumbing.quiet_known_warnings()
+    plumbing.cli("bench.py", bench, args, resume="the rows printed so far were measured in full")
 
 
 def quiet(fn, *a):

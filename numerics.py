@@ -197,6 +197,10 @@ def build_parser():
 def numerics(args):
     plumbing.check_args(args, at_least_1=("batches", "updates"), optional_at_least_1=("threads",))
     if args.make_state:
+        p = build_parser()
+        if args.state or (args.batches, args.updates) != (p.get_default("batches"), p.get_default("updates")):
+            raise plumbing.UsageError("--make-state only makes the state; run --state RUN_DIR (with --batches, "
+                                      "--updates) once it is made")
         return make_state(args.make_state, args.threads)
     if not args.state:
         raise plumbing.UsageError("give --state RUN_DIR, or --make-state RUN_DIR first")

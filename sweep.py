@@ -28,7 +28,7 @@ import signal
 import sys
 import time
 
-from plumbing import (RunError, UsageError, cli, folder, load_config, lock_run_dir, make_env, parser,
+from plumbing import (RunError, UsageError, check_args, cli, folder, load_config, lock_run_dir, make_env, parser,
                       quiet_known_warnings, settings_of)
 
 ALGOS = {"bel": ("bel", []), "td3-ensemble": ("bel", ["--ensemble"]), "td3": ("td3_baseline", []),
@@ -89,8 +89,12 @@ def takes(script, group):
     return not unknown
 
 
+SLURM_OPTIONS = ("--partition", "--time-min", "--cpus", "--gpus")
+
+
 def parse_args(argv=None):
-    args, rest = build_parser().parse_known_args(sys.argv[1:] if argv is None else argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args, rest = build_parser().parse_known_args(argv)
     # each once: two jobs of one grid must never share a run folder
     args.envs = list(dict.fromkeys(e for e in args.envs.split(",") if e))
     args.algos = list(dict.fromkeys(a for a in args.algos.split(",") if a))
@@ -98,8 +102,10 @@ def parse_args(argv=None):
     unknown = [a for a in args.algos if a not in ALGOS]
     if unknown or not args.algos:
         raise UsageError(f"unknown algo {', '.join(unknown) or '(none)'}; choose from {', '.join(ALGOS)}")
-    if args.parallel < 1:
-        raise UsageError(f"--parallel must be at least 1, got {args.parallel}")
+    check_args(args, at_least_1=("parallel", "time_min", "cpus"), non_negative=("gpus",))
+    slurm_only = [a.split("=")[0] for a in argv if a.split("=")[0] in SLURM_OPTIONS]
+    if slurm_only and args.cluster != "slurm":
+        raise UsageError(f"{slurm_only[0]} goes with --cluster slurm")
     for env in args.envs or [""]:
         make_env(env).close()  # one line for an unknown env, before any job starts
     scripts = sorted({ALGOS[a][0] for a in args.algos})

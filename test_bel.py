@@ -3525,6 +3525,11 @@ def test_sweep_starts_afresh_a_job_killed_before_its_first_checkpoint(tmp_path, 
     (["--seed", "3"], "--seed is set by the grid"),
     (["--total-steps", "-5"], "HalfCheetah-v4__bel__seed0: --total-steps must be at least 1, got -5"),
     (["--hidden", "abc"], "argument --hidden"),
+    (["--parallel", "0"], "--parallel must be at least 1, got 0"),
+    (["--time-min", "-5"], "--time-min must be at least 1, got -5"),
+    (["--gpus", "-1"], "--gpus must be a finite number >= 0, got -1"),
+    (["--partition", "gpu"], "--partition goes with --cluster slurm"),  # was ignored by the local executor
+    (["--cpus", "4"], "--cpus goes with --cluster slurm"),
 ])
 def test_bad_grid_is_one_line_and_exit_2_before_any_job(change, message, tmp_path, capsys):
     import sweep
@@ -3799,6 +3804,8 @@ def test_bench_precision_and_numerics_run_on_a_saved_state(first_run, capsys):
     ("numerics", ["--updates", "0"], "--updates must be at least 1, got 0"),
     ("numerics", ["hand-edited"], "config.json and checkpoint.pt do not make a learner (KeyError 'noise_in_action_units')"),
     ("numerics", ["--make-state"], "exists: give a new folder, or use it with --state"),
+    ("numerics", ["--make-state", "--batches", "3"], "--make-state only makes the state; run --state RUN_DIR"),
+    ("numerics", ["--make-state", "--state", "x"], "--make-state only makes the state; run --state RUN_DIR"),
     *[("numerics", [change], message) for change, message in [
         ({"batch_size": 0}, "config.json has batch_size 0, where a run writes a whole number >= 1"),
         ({"batch_size": "16"}, 'config.json has batch_size "16", where'),
@@ -3823,8 +3830,8 @@ def test_bench_and_numerics_bad_input_is_one_line_and_exit_2(script, argv, messa
             cfg.update(argv[0])
         json.dump(cfg, open(run_dir / "config.json", "w"))
         argv = ["--state", str(run_dir)]
-    elif argv == ["--make-state"]:
-        argv = ["--make-state", first_run]
+    elif argv[0] == "--make-state":  # an existing folder: the make-state run never starts
+        argv = ["--make-state", first_run, *argv[1:]]
     elif script == "numerics":
         argv = argv + ["--state", first_run]
     threads = torch.get_num_threads()
@@ -3833,6 +3840,25 @@ def test_bench_and_numerics_bad_input_is_one_line_and_exit_2(script, argv, messa
     finally:
         torch.set_num_threads(threads)
     assert code == 2 and len(err) == 1 and message in err[0] and err[0].startswith(f"{script}.py: error:"), err
+
+
+@pytest.mark.parametrize("mode, where", [(["--precision"], "precision"), (["--scaling"], "scaling"),
+                                         (["--brp"], "brp_steps"), ([], "bench_update")])
+def test_bench_stopped_with_ctrl_c_is_one_line_and_exit_130(mode, where, monkeypatch, capsys):
+    """Ctrl-C in any of bench.py's modes (three were a traceback): one line, exit code 130."""
+    import bench
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(bench, where, interrupted)
+    threads = torch.get_num_threads()
+    try:
+        code, err = exit_lines(bench.main, mode + ["--quick"] * (where != "brp_steps"), capsys)
+    finally:
+        torch.set_num_threads(threads)
+    assert code == 130 and err == ["bench.py: interrupted; every file written so far is complete (the rows printed so "
+                                   "far were measured in full)"]
 
 
 def test_matmul_bf16_rounds_the_hidden_layers_and_keeps_the_output_layer_fp32():
