@@ -472,6 +472,9 @@ def claim_run_dir(path):
     except OSError as e:
         raise UsageError(f"cannot create the run folder {path!r} ({e.strerror}); give another --run-dir") from None
     if os.path.exists(os.path.join(path, "config.json")):
+        if not os.path.exists(os.path.join(path, "checkpoint.pt")):
+            raise UsageError(f"{path} holds a run without checkpoint.pt, which cannot be resumed; remove the folder to "
+                             "start it again, or give another --run-dir")
         raise UsageError(f"{path} holds a run already; continue it with --resume {path}, or give another --run-dir")
     return path
 
@@ -734,6 +737,9 @@ class Run:
             ckpt = torch.load(path, weights_only=False)
             meta = ckpt.pop("meta")
             ckpt["counters"]
+        except FileNotFoundError:
+            raise UsageError(f"{self.dir} has no checkpoint.pt (a run killed before its first evaluation, or a copy "
+                             "without it), so it cannot be resumed: start it again in a new folder") from None
         except Exception as e:
             if out_of_memory(e):  # not the checkpoint's fault
                 raise

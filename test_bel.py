@@ -1870,6 +1870,21 @@ def test_out_and_run_dir_together_are_one_line_and_exit_2(tmp_path, capsys):
         assert not os.listdir(tmp_path)
 
 
+def test_a_run_dir_that_holds_a_run_is_one_line_and_exit_2(first_run, tmp_path, capsys):
+    """--run-dir on a folder that holds a run: continue it with --resume where it has a checkpoint, else
+    (--resume cannot) remove it or give another folder; the folder is left as it was."""
+    run_dir = tmp_path / "run"
+    shutil.copytree(first_run, run_dir)
+    for checkpoint, message in ((True, f"holds a run already; continue it with --resume {run_dir}, or give another --run-dir"),
+                                (False, "holds a run without checkpoint.pt, which cannot be resumed; remove the folder "
+                                        "to start it again, or give another --run-dir")):
+        if not checkpoint:
+            os.remove(run_dir / "checkpoint.pt")
+        files = sorted(os.listdir(run_dir))
+        code, err = exit_lines(bel.main, TINY + ["--run-dir", str(run_dir)], capsys)
+        assert code == 2 and err == [f"bel.py: error: {run_dir} {message}"] and sorted(os.listdir(run_dir)) == files
+
+
 class SpacesEnv(gym.Env):
     """An env with the observation and action spaces it is given, for make_env's checks."""
 
@@ -2134,7 +2149,8 @@ def checkpointed_runs(tmp_path_factory):
 
 
 @pytest.mark.parametrize("damage, message", [
-    ("missing", "cannot read the checkpoint"),
+    ("missing", "has no checkpoint.pt (a run killed before its first evaluation, or a copy without it), so it cannot "
+                "be resumed: start it again in a new folder"),
     ("truncated", "cannot read the checkpoint"),
     ("other sizes", "does not match"),
     ("older format", "older bel.py"),
