@@ -80,6 +80,8 @@ def build_parser():
 
 
 PLAY_OPTIONS = {"--play", "--episodes", "--video", "--video-steps", "--seed"}  # --seed: the episodes' starts
+# What TD3-Ensemble (--ensemble) has none of: BRP, BTT, recombination.
+BEL_ONLY = ("--brp-max-delta", "--brp-step", "--btt-max-delta", "--alpha", "--sigma", "--recombine", "--brp-states")
 
 
 def parse_args(argv=None):
@@ -89,6 +91,9 @@ def parse_args(argv=None):
     extra = sorted(given - PLAY_OPTIONS) if args.play else []
     if extra:
         raise UsageError(f"--play takes its settings from RUN_DIR/config.json; drop {', '.join(extra)}")
+    unused = sorted(given & set(BEL_ONLY)) if args.ensemble else []
+    if unused:
+        raise UsageError(f"--ensemble (TD3-Ensemble) has no BRP, BTT or recombination; drop {', '.join(unused)}")
     alone = sorted(given & PLAY_OPTIONS - {"--play", "--seed"}) if not args.play else []
     if alone:
         raise UsageError(f"{alone[0]} goes with --play RUN_DIR")

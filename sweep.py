@@ -5,8 +5,9 @@
 
 Algos: bel, td3-ensemble (bel.py --ensemble), td3 (td3_baseline.py), and Figure 3's ablations
 bel-no-brp (--brp-max-delta 0), bel-no-btt (--alpha 0), bel-distill (--recombine distill).
-Run options (--total-steps, --hidden, ...) go to every run whose script takes them; an ablation's
-own flag wins over the same run option (bel-no-btt keeps --alpha 0 beside --alpha 0.5 for bel).
+Run options (--total-steps, --hidden, ...) go to every run whose script takes them (td3-ensemble's
+none of BEL's own, --alpha, --brp-step, ...); an ablation's own flag wins over the same run option
+(bel-no-btt keeps --alpha 0 beside --alpha 0.5 for bel).
 
 Each job's folder is OUT/<env>__<algo>__seed<seed> (no timestamp). Calling the same command again
 skips the finished runs, resumes the others from their checkpoints and starts afresh those killed
@@ -28,6 +29,7 @@ import signal
 import sys
 import time
 
+import bel
 from plumbing import (RunError, UsageError, check_args, cli, folder, load_config, lock_run_dir, make_env, parser,
                       quiet_known_warnings, settings_of)
 
@@ -83,8 +85,12 @@ def split_options(tokens):
     return groups
 
 
-def takes(script, group):
-    """Whether `script`'s parser has this option; a value it refuses is that parser's one-line error."""
+def uses(algo, group):
+    """Whether `algo`'s script has this option and the algo uses it (td3-ensemble has none of BEL's own);
+    a value the script refuses is that parser's one-line error."""
+    script, extra = ALGOS[algo]
+    if "--ensemble" in extra and group[0].split("=")[0] in bel.BEL_ONLY:
+        return False
     _, unknown = importlib.import_module(script).build_parser().parse_known_args(group)
     return not unknown
 
@@ -109,15 +115,16 @@ def parse_args(argv=None):
     for env in args.envs or [""]:
         make_env(env).close()  # one line for an unknown env, before any job starts
     scripts = sorted({ALGOS[a][0] for a in args.algos})
-    args.options = {s: [] for s in scripts}
+    args.options = {a: [] for a in args.algos}
     for group in split_options(rest):
         if group[0].split("=")[0] in GRID_OPTIONS:
             raise UsageError(f"{group[0]} is set by the grid; drop it")
-        takers = [s for s in scripts if takes(s, group)]
+        takers = [a for a in args.algos if uses(a, group)]
         if not takers:
-            raise UsageError(f"no script of this grid takes {' '.join(group)} ({', '.join(s + '.py' for s in scripts)})")
-        for s in takers:
-            args.options[s] += group
+            raise UsageError(f"no run of this grid takes {' '.join(group)} ({', '.join(s + '.py' for s in scripts)}"
+                             f"{'; td3-ensemble has no BRP, BTT or recombination' if 'td3-ensemble' in args.algos else ''})")
+        for a in takers:
+            args.options[a] += group
     for job in jobs(args):
         if status(job.run_dir) != "new":
             check_settings(job)
@@ -147,8 +154,9 @@ def check_settings(job):
     module = importlib.import_module(job.script)
     asked = vars(module.build_parser().parse_args(job.argv))
     held = vars(settings_of(module.build_parser, load_config(job.run_dir), job.run_dir, None))
-    no_brp = held.get("ensemble") or held.get("brp_max_delta") == 0  # BRP's step is no setting of such a run
-    differ = [k for k in asked if k not in RUN_NEUTRAL and asked[k] != held[k] and not (k == "brp_step" and no_brp)]
+    unused = ({f[2:].replace("-", "_") for f in bel.BEL_ONLY} if held.get("ensemble")  # no settings of such a run
+              else {"brp_step"} if held.get("brp_max_delta") == 0 else set())
+    differ = [k for k in asked if k not in RUN_NEUTRAL and k not in unused and asked[k] != held[k]]
     if differ:
         def flag(k, v):
             name = "--" + k.replace("_", "-")
@@ -218,7 +226,7 @@ def jobs(args):
             script, extra = ALGOS[algo]
             for seed in args.seeds:
                 run_dir = os.path.join(args.out, f"{env}__{algo}__seed{seed}")
-                yield Job(script, ["--env", env, "--seed", str(seed), *args.options[script], *extra], run_dir)
+                yield Job(script, ["--env", env, "--seed", str(seed), *args.options[algo], *extra], run_dir)
 
 
 def executor(args):

@@ -1829,6 +1829,8 @@ def test_set_threads_flushes_subnormals_on_every_thread(flushed, finished):
     (["--alpha", "inf"], "--alpha must be a finite number >= 0, got inf"),
     (["--brp-max-delta", "inf"], "--brp-max-delta must be a finite number >= 0, got inf"),
     (["--lr", "5", "--play", "runs/x"], "--play takes its settings from RUN_DIR/config.json; drop --lr"),
+    (["--ensemble", "--alpha", "0.5", "--recombine", "distill"],
+     "--ensemble (TD3-Ensemble) has no BRP, BTT or recombination; drop --alpha, --recombine"),
     (["--resume", ""], "argument --resume: needs a folder, got an empty path"),  # was a new 1M-step run
     (["--play", ""], "argument --play: needs a folder, got an empty path"),
     (["--run-dir", ""], "argument --run-dir: needs a folder, got an empty path"),
@@ -3425,12 +3427,14 @@ def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path, capsys):
 def test_sweep_counts_a_run_as_its_own_only_with_its_settings(first_run, tmp_path):
     """sweep.check_settings on a folder written before --brp-step (eq. 6 literally): refused under the
     bounded default for BEL, but not for a run without BRP (TD3-Ensemble, --brp-max-delta 0), whose
-    step is no setting; the thread count never matters."""
+    step is no setting, nor for a TD3-Ensemble run that recorded another alpha (which sweep.py gave
+    such runs before bel.py --ensemble refused it); the thread count never matters."""
     import sweep
     run_dir = tmp_path / "run"
     shutil.copytree(first_run, run_dir)
     cfg = {k: v for k, v in json.load(open(run_dir / "config.json")).items() if k != "brp_step"}
     for extra, change, refused in [([], {}, True), (["--ensemble"], {"ensemble": True}, False),
+                                   (["--ensemble"], {"ensemble": True, "alpha": 0.5, "brp_states": 7}, False),
                                    (["--brp-max-delta", "0"], {"brp_max_delta": 0.0}, False),
                                    (["--brp-step", "literal", "--threads", "2"], {}, False)]:
         json.dump({**cfg, **change}, open(run_dir / "config.json", "w"))
@@ -3537,7 +3541,7 @@ def test_sweep_starts_afresh_a_job_killed_before_its_first_checkpoint(tmp_path, 
     (["--algos", "bel,nope"], "unknown algo nope"),
     (["--envs", "NoSuchEnv-v0"], "cannot make env"),
     (["--seeds", "5-3"], "empty range"),
-    (["--nope", "1"], "no script of this grid takes --nope 1"),
+    (["--nope", "1"], "no run of this grid takes --nope 1"),
     (["--seed", "3"], "--seed is set by the grid"),
     (["--total-steps", "-5"], "HalfCheetah-v4__bel__seed0: --total-steps must be at least 1, got -5"),
     (["--hidden", "abc"], "argument --hidden"),
@@ -3582,6 +3586,19 @@ def test_an_ablations_own_flag_wins_over_a_run_option():
     assert {name: (a.alpha, a.brp_max_delta) for name, a in ran.items()} == {
         "HalfCheetah-v4__bel__seed0": (0.5, 0.2), "HalfCheetah-v4__bel-no-btt__seed0": (0.0, 0.2),
         "HalfCheetah-v4__bel-no-brp__seed0": (0.5, 0.0)}
+
+
+def test_bels_own_options_go_to_no_td3_ensemble_job():
+    """--alpha and --brp-step beside bel and td3-ensemble: bel's jobs get them, td3-ensemble's (which bel.py
+    --ensemble now refuses them for) do not; a grid where no run takes them is one line."""
+    import sweep
+    grid = ["--envs", "HalfCheetah-v4", "--seeds", "0", "--out", "unused", "--alpha", "0.5", "--brp-step", "floor"]
+    args = sweep.parse_args(grid + ["--algos", "bel,td3-ensemble"])
+    argv = {os.path.basename(j.run_dir): j.argv for j in sweep.jobs(args)}
+    assert argv["HalfCheetah-v4__bel__seed0"][4:8] == ["--alpha", "0.5", "--brp-step", "floor"]
+    assert not {"--alpha", "--brp-step"} & set(argv["HalfCheetah-v4__td3-ensemble__seed0"])
+    with pytest.raises(plumbing.UsageError, match=r"no run of this grid takes --alpha 0\.5 \(bel\.py; td3-ensemble has"):
+        sweep.parse_args(grid + ["--algos", "td3-ensemble"])
 
 
 def test_sweep_with_a_failed_job_exits_1_naming_it(tmp_path, capsys):
