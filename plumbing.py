@@ -738,7 +738,7 @@ class Run:
             meta = ckpt.pop("meta")
             ckpt["counters"]
         except FileNotFoundError:
-            raise UsageError(f"{self.dir} has no checkpoint.pt (a run killed before its first evaluation, or a copy "
+            raise UsageError(f"{self.dir} has no checkpoint.pt (a run killed before its first checkpoint, or a copy "
                              "without it), so it cannot be resumed: start it again in a new folder") from None
         except Exception as e:
             if out_of_memory(e):  # not the checkpoint's fault

@@ -121,27 +121,31 @@ def parse_args(argv=None):
             raise UsageError(f"{group[0]} is set by the grid; drop it")
         takers = [a for a in args.algos if uses(a, group)]
         if not takers:
+            bel_only = "td3-ensemble" in args.algos and group[0].split("=")[0] in bel.BEL_ONLY
             raise UsageError(f"no run of this grid takes {' '.join(group)} ({', '.join(s + '.py' for s in scripts)}"
-                             f"{'; td3-ensemble has no BRP, BTT or recombination' if 'td3-ensemble' in args.algos else ''})")
+                             f"{'; td3-ensemble has no BRP, BTT or recombination' if bel_only else ''})")
         for a in takers:
             args.options[a] += group
+    restarts = []
     for job in jobs(args):
         if status(job.run_dir) != "new":
             check_settings(job)
         if status(job.run_dir) == "restart":
-            print(f"{job.run_dir} holds evaluations but no checkpoint.pt: it starts over", file=sys.stderr, flush=True)
+            restarts.append(job.run_dir)
     # Each new run's own checks (ranges, --device) before any job starts; with SLURM each job makes them where
     # it runs. Their warnings are printed once, not once per run.
     if args.cluster == "local":
         warnings = io.StringIO()
         with contextlib.redirect_stderr(warnings):
-            for job in (j for j in jobs(args) if status(j.run_dir) == "new"):
+            for job in (j for j in jobs(args) if status(j.run_dir) in ("new", "restart")):
                 try:
                     importlib.import_module(job.script).parse_args(job.argv + ["--run-dir", job.run_dir])
                 except UsageError as e:
                     raise UsageError(f"{os.path.basename(job.run_dir)}: {e}") from None
         for line in dict.fromkeys(warnings.getvalue().splitlines()):
             print(line, file=sys.stderr, flush=True)
+    for run_dir in restarts:  # once no check can refuse the grid
+        print(f"{run_dir} holds evaluations but no checkpoint.pt: it starts over", file=sys.stderr, flush=True)
     return args
 
 

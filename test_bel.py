@@ -1474,6 +1474,10 @@ TINY = ["--env", "HalfCheetah-v4", "--n-offspring", "2", "--hidden", "16,16", "-
         "--warmup-steps", "400", "--total-steps", "1400", "--eval-every", "400", "--eval-episodes", "2",
         "--max-episode-steps", "200", "--brp-states", "64", "--threads", "1"]
 
+# TD3-Ensemble's: TINY less --brp-states, which bel.py --ensemble refuses (it has no BRP).
+ENSEMBLE_TINY = TINY[:TINY.index("--brp-states")] + TINY[TINY.index("--brp-states") + 2:] + ["--ensemble"]
+
+
 def tiny_run(tmp_path, *extra):
     return bel.train(bel.parse_args(TINY + ["--out", str(tmp_path), *extra]))
 
@@ -1485,7 +1489,7 @@ def tiny_run(tmp_path, *extra):
 # own. RUNS are the runs of the fixtures named there, each in --out {folder}.
 RUNS = {"first_run": [["bel.py", *TINY]],
         "seed1_run": [["bel.py", *TINY, "--seed", "1"]],
-        "ensemble_run": [["bel.py", *TINY, "--ensemble"]],
+        "ensemble_run": [["bel.py", *ENSEMBLE_TINY]],
         "checkpointed_runs": [["bel.py", *TINY, "--total-steps", "800"],
                               ["bel.py", *TINY, "--total-steps", "800", "--hidden", "8,8"]],
         "td3_run": [["td3_baseline.py", "--total-steps", "1500", "--start-steps", "500", "--eval-every", "500",
@@ -2151,7 +2155,7 @@ def checkpointed_runs(tmp_path_factory):
 
 
 @pytest.mark.parametrize("damage, message", [
-    ("missing", "has no checkpoint.pt (a run killed before its first evaluation, or a copy without it), so it cannot "
+    ("missing", "has no checkpoint.pt (a run killed before its first checkpoint, or a copy without it), so it cannot "
                 "be resumed: start it again in a new folder"),
     ("truncated", "cannot read the checkpoint"),
     ("other sizes", "does not match"),
@@ -2717,7 +2721,7 @@ def test_the_ensemble_evaluates_its_fittest_offspring(tmp_path, monkeypatch):
     highest return in that iteration's roll-outs (the argmax computed here)."""
     trace = LoopTrace(monkeypatch)
     n = 3
-    tiny_run(tmp_path, "--ensemble", "--n-offspring", str(n), "--total-steps", "1600")
+    bel.train(bel.parse_args(ENSEMBLE_TINY + ["--out", str(tmp_path), "--n-offspring", str(n), "--total-steps", "1600"]))
     iterations = trace.iterations(n)
     assert len(iterations) == 2 and len(trace.evaluated) == 3 and not trace.brp_centers
     assert all(loss is None for _, loss in trace.trains)
@@ -3529,6 +3533,12 @@ def test_sweep_starts_afresh_a_job_killed_before_its_first_checkpoint(tmp_path, 
     assert code == 2 and err == [f"sweep.py: error: {job.run_dir} holds a run with --lr 0.001, where this grid gives "
                                  "--lr 0.002: give another --out, or the run's settings"]
     assert read_rows(job.run_dir, "eval.csv") == evaluated
+    other = tmp_path / "sweep" / "HalfCheetah-v4__bel__seed1"  # a grid refused for another folder: no word of a restart
+    shutil.copytree(job.run_dir, other)
+    code, err = exit_lines(sweep.main, [("0-1" if a == "0" and grid[k - 1] == "--seeds" else a) for k, a in enumerate(grid)],
+                           capsys)
+    assert code == 2 and len(err) == 1 and err[0].startswith(f"sweep.py: error: {other} holds a run with --seed 0"), err
+    shutil.rmtree(other)
     sweep.parse_args(grid)
     assert capsys.readouterr().err.splitlines() == [f"{job.run_dir} holds evaluations but no checkpoint.pt: it starts over"]
     job()
@@ -3599,6 +3609,8 @@ def test_bels_own_options_go_to_no_td3_ensemble_job():
     assert not {"--alpha", "--brp-step"} & set(argv["HalfCheetah-v4__td3-ensemble__seed0"])
     with pytest.raises(plumbing.UsageError, match=r"no run of this grid takes --alpha 0\.5 \(bel\.py; td3-ensemble has"):
         sweep.parse_args(grid + ["--algos", "td3-ensemble"])
+    with pytest.raises(plumbing.UsageError, match=r"no run of this grid takes --nope 1 \(bel\.py\)$"):
+        sweep.parse_args(grid[:6] + ["--nope", "1", "--algos", "td3-ensemble"])
 
 
 def test_sweep_with_a_failed_job_exits_1_naming_it(tmp_path, capsys):
@@ -3767,7 +3779,7 @@ def test_resume_keeps_the_runs_matmul(checkpointed_runs, bf16_run, tmp_path, cap
     import sweep
     options = sweep.parse_args(["--envs", "HalfCheetah-v4", "--seeds", "0", "--algos", "bel,td3", "--out",
                                 str(tmp_path / "s"), "--matmul", "bf16"]).options
-    assert options == {"bel": ["--matmul", "bf16"], "td3_baseline": ["--matmul", "bf16"]}
+    assert options == {"bel": ["--matmul", "bf16"], "td3": ["--matmul", "bf16"]}
 
 
 def test_matmul_precision_is_restored_after_train_even_when_it_fails():
