@@ -251,7 +251,8 @@ class Population:
             run.evaluate(self.eval_env, self.center)
         if due or run.stopping:
             self.checkpoint()
-        run.line(f"gen {run.generation} | best fitness {max(returns):.1f} | eval {run.last_eval:.1f} | ")
+        last = "none yet" if math.isnan(run.last_eval) else f"{run.last_eval:.1f}"  # before the first evaluation
+        run.line(f"gen {run.generation} | best fitness {max(returns):.1f} | eval {last} | ")
 
     def generators(self):
         return [self.train_gen, self.main_gen, *self.noise_gens, self.heldout_gen]

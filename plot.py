@@ -320,7 +320,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("runs", nargs="+", help="run folders written by bel.py or td3_baseline.py")
     p.add_argument("--out", default="results", help="folder for results.md and the PNGs (default: results)")
-    p.add_argument("--weights-also", nargs="*", default=[], metavar="RUN_DIR",
+    p.add_argument("--weights-also", nargs="+", default=[], metavar="RUN_DIR",
                    help="more runs for center_weights.png only (earlier BEL runs to compare), not in the table or curves")
     p.add_argument("--until", type=int, default=None, metavar="ENV_STEPS",
                    help="read the runs as they stood at this many env steps (their evaluations up to that grid "
@@ -338,7 +338,17 @@ def main(argv=None):
         usage_error(f"{twice[0]} is given twice: each run counts once")
     if args.until is not None and args.until <= 0:
         usage_error(f"--until must be a positive number of env steps, got {args.until}")
+    for path in args.runs + args.weights_also:
+        if not os.path.isdir(path):
+            usage_error(f"{path} is not a folder; give run folders written by bel.py or td3_baseline.py")
+    also = [os.path.realpath(path) for path in args.weights_also]
+    if len(set(also)) < len(also):
+        usage_error("a run is given twice to --weights-also: each run counts once")
     weights_only = [load_run(path) for path in args.weights_also]  # all read before any file is written
+    for run in weights_only:
+        if not run["algo"].startswith("bel"):
+            usage_error(f"{run['path']} is a {run['algo']} run; --weights-also takes BEL runs, whose centers "
+                        "center_weights.png draws")
     loaded = [load_run(path, args.until) for path in args.runs]
     runs = [run for run in loaded if len(run["returns"])]  # not those still before their first evaluation
     if not runs:

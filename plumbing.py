@@ -283,10 +283,23 @@ def stream_seeds(seed, n_offspring):
 # ------------------------------------------------------------------------------------------------
 
 
+def latest_version(env_id):
+    """For an id without its version ("HalfCheetah") whose env is registered with versions: the latest."""
+    try:
+        namespace, name, version = gym.envs.registration.parse_env_id(env_id)
+    except (gym.error.Error, TypeError):
+        return None  # gym.make says what is wrong with it
+    versions = [s.version for s in gym.registry.values() if (s.namespace, s.name) == (namespace, name) and s.version]
+    return max(versions) if version is None and env_id not in gym.registry and versions else None
+
+
 def make_env(env_id, max_episode_steps=None, **kwargs):
     """gymnasium.make, with one clear error for an unknown env or an action space we can't use."""
     if max_episode_steps is not None:
         kwargs["max_episode_steps"] = max_episode_steps
+    latest = latest_version(env_id)
+    if latest is not None:  # gymnasium would take the latest version, which a later release may change
+        raise UsageError(f"env {env_id!r} names no version: give one, such as {env_id}-v{latest} (the latest here)")
     try:
         env = gym.make(env_id, **kwargs)
     except (gym.error.Error, ImportError) as e:  # ImportError: a "module:Env" id whose module is missing

@@ -102,7 +102,7 @@ def parse_args(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     args, rest = build_parser().parse_known_args(argv)
     # each once: two jobs of one grid must never share a run folder
-    args.envs = list(dict.fromkeys(e for e in args.envs.split(",") if e))
+    envs, args.envs = args.envs, list(dict.fromkeys(e for e in args.envs.split(",") if e))
     args.algos = list(dict.fromkeys(a for a in args.algos.split(",") if a))
     args.seeds = list(dict.fromkeys(parse_seeds(args.seeds)))
     unknown = [a for a in args.algos if a not in ALGOS]
@@ -112,7 +112,9 @@ def parse_args(argv=None):
     slurm_only = [a.split("=")[0] for a in argv if a.split("=")[0] in SLURM_OPTIONS]
     if slurm_only and args.cluster != "slurm":
         raise UsageError(f"{slurm_only[0]} goes with --cluster slurm")
-    for env in args.envs or [""]:
+    if not args.envs:
+        raise UsageError(f"--envs {envs!r} names no env; give ids such as HalfCheetah-v4,Walker2d-v4")
+    for env in args.envs:
         make_env(env).close()  # one line for an unknown env, before any job starts
     scripts = sorted({ALGOS[a][0] for a in args.algos})
     args.options = {a: [] for a in args.algos}

@@ -1817,6 +1817,7 @@ def test_set_threads_flushes_subnormals_on_every_thread(flushed, finished):
 
 @pytest.mark.parametrize("argv, message", [
     (["--env", "NoSuchEnv-v0"], "cannot make env"),
+    (["--env", "HalfCheetah"], "env 'HalfCheetah' names no version: give one, such as HalfCheetah-v"),  # was the latest's
     (["--env", "CartPole-v1"], "Discrete action space"),
     (["--n-offspring", "0"], "--n-offspring"),
     (["--brp-max-delta", "-0.1"], "--brp-max-delta"),
@@ -1864,6 +1865,15 @@ def test_play_options_out_of_place_are_one_line_and_exit_2(argv, message, tmp_pa
     code, err = exit_lines(bel.main, argv if play else TINY + ["--out", str(tmp_path)] + argv, capsys)
     assert code == 2 and err == [f"bel.py: error: {message}"]
     assert not os.listdir(tmp_path)
+
+
+def test_the_iteration_line_says_when_no_evaluation_was_made_yet(tmp_path, capsys):
+    """An iteration that ends before the first evaluation says "eval none yet" (it said "eval nan"); the
+    next, past 400 env steps, gives eval.csv's return."""
+    run_dir = tiny_run(tmp_path, "--warmup-steps", "100", "--max-episode-steps", "100", "--total-steps", "500")
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("steps ")]
+    assert [line.split(" | ")[3] for line in lines] == [
+        "eval none yet", f"eval {float(read_eval(run_dir)[-1]['return_mean']):.1f}"], lines
 
 
 def test_out_and_run_dir_together_are_one_line_and_exit_2(tmp_path, capsys):
@@ -3053,6 +3063,9 @@ def last_cell(text, k, value):
     return "\n".join(lines[:-1] + [",".join(cells[:k] + [value] + cells[k + 1:])]) + "\n"
 
 
+TD3_RESULT = os.path.join(HERE, "results", "halfcheetah-64-100k", "HalfCheetah-v4__td3__seed0")
+
+
 @pytest.mark.parametrize("name, damage, message", [
     ("eval.csv", lambda text: "noise\nmore noise\n", "eval.csv line 2: steps is None"),
     ("eval.csv", lambda text: text.rstrip("\n").rsplit(",", 2)[0] + ",xyz,0.1\n", "return_mean is 'xyz'"),
@@ -3080,9 +3093,8 @@ def last_cell(text, k, value):
 ])
 def test_plot_of_a_damaged_run_folder_is_one_line(first_run, name, damage, message, tmp_path, capsys):
     """A run folder whose files do not read as a run's (noise, a cell that is not a finite number or
-    emptied, a cut-off last line, a config.json without what plot.py reads, or with a value of another type): one
-    line naming the folder, before any file is written; a bad option or one run folder given twice:
-    one line and exit 2."""
+    emptied, a cut-off last line, a config.json without what plot.py reads, or with a value of another
+    type): one line naming the folder, before any file is written."""
     import plot
     run = tmp_path / "run"
     shutil.copytree(first_run, run)
@@ -3090,9 +3102,23 @@ def test_plot_of_a_damaged_run_folder_is_one_line(first_run, name, damage, messa
     code, err = exit_lines(plot.main, [str(run), "--out", str(tmp_path / "out")], capsys)
     assert code.startswith(f"plot.py: error: {run} is not a complete run folder (") and message in code, code
     assert not os.path.exists(tmp_path / "out")
+
+
+def test_plot_of_bad_options_is_one_line_and_exit_2(first_run, tmp_path, capsys):
+    """A bad option, one run given twice, a path that is no folder, an empty or repeated --weights-also, a
+    --weights-also run that center_weights.png does not draw: one line, exit code 2."""
+    import plot
+    run = tmp_path / "run"
     for argv in (["--until", "abc", first_run], ["--bogus", first_run], [], [first_run, first_run + "/"]):
         code, err = exit_lines(plot.main, argv, capsys)
         assert code == 2 and len(err) == 1 and err[0].startswith("plot.py: error: "), err
+    for argv, message in [([str(run / "nope")], f"{run}/nope is not a folder; give run folders written by bel.py or "
+                                                 "td3_baseline.py"),
+                          ([first_run, "--weights-also"], "argument --weights-also: expected at least one argument"),
+                          ([first_run, "--weights-also", first_run, first_run + "/"], "a run is given twice to --weights-also"),
+                          ([first_run, "--weights-also", TD3_RESULT], f"{TD3_RESULT} is a td3 run; --weights-also takes BEL runs")]:
+        code, err = exit_lines(plot.main, argv + ["--out", str(tmp_path / "out")], capsys)
+        assert code == 2 and len(err) == 1 and err[0].startswith(f"plot.py: error: {message}"), err
 
 
 def test_plot_refuses_to_average_runs_of_other_settings(checkpointed_runs, tmp_path, capsys):
@@ -3550,6 +3576,8 @@ def test_sweep_starts_afresh_a_job_killed_before_its_first_checkpoint(tmp_path, 
 @pytest.mark.parametrize("change, message", [
     (["--algos", "bel,nope"], "unknown algo nope"),
     (["--envs", "NoSuchEnv-v0"], "cannot make env"),
+    (["--envs", ","], "--envs ',' names no env; give ids such as HalfCheetah-v4,Walker2d-v4"),
+    (["--envs", "Walker2d"], "env 'Walker2d' names no version: give one, such as Walker2d-v"),
     (["--seeds", "5-3"], "empty range"),
     (["--nope", "1"], "no run of this grid takes --nope 1"),
     (["--seed", "3"], "--seed is set by the grid"),
