@@ -381,8 +381,13 @@ def main(argv=None):
     except OSError as e:
         raise SystemExit(f"plot.py: error: cannot write {e.filename or 'a PNG in ' + args.out} ({e.strerror}); results.md "
                          "was written; give another --out") from None
+    removed = [name for name, drawn in (("diversity.png", drew), ("center_weights.png", weights))
+               if not drawn and os.path.exists(os.path.join(args.out, name))]
+    for name in removed:  # an earlier plot's, of runs not in this table
+        os.remove(os.path.join(args.out, name))
     print(f"wrote {args.out}/results.md, learning_curves.png" + (", diversity.png" if drew else "")
-          + (", center_weights.png" if weights else ""))
+          + (", center_weights.png" if weights else "")
+          + (f"; removed the earlier {' and '.join(removed)}, of runs not in this table" if removed else ""))
 
 
 if __name__ == "__main__":

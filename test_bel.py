@@ -3104,6 +3104,21 @@ def test_plot_of_a_damaged_run_folder_is_one_line(first_run, name, damage, messa
     assert not os.path.exists(tmp_path / "out")
 
 
+@pytest.mark.skipif(not importlib.util.find_spec("matplotlib"), reason="the PNGs need matplotlib")
+def test_plot_leaves_no_png_of_an_earlier_plot(first_run, tmp_path, capsys):
+    """A TD3 run plotted into a folder where a BEL run's plot drew diversity.png and center_weights.png:
+    those two, of a run not in the new table, are removed, and the line says so."""
+    import plot
+    plot.main([first_run, "--out", str(tmp_path)])
+    assert {"diversity.png", "center_weights.png"} <= set(os.listdir(tmp_path))
+    capsys.readouterr()
+    plot.main([TD3_RESULT, "--out", str(tmp_path)])
+    assert sorted(os.listdir(tmp_path)) == ["learning_curves.png", "results.md"]
+    assert capsys.readouterr().out.splitlines()[-1] == (f"wrote {tmp_path}/results.md, learning_curves.png; removed the "
+                                                        "earlier diversity.png and center_weights.png, of runs not in "
+                                                        "this table")
+
+
 def test_plot_of_bad_options_is_one_line_and_exit_2(first_run, tmp_path, capsys):
     """A bad option, one run given twice, a path that is no folder, an empty or repeated --weights-also, a
     --weights-also run that center_weights.png does not draw: one line, exit code 2."""
