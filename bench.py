@@ -516,6 +516,10 @@ def parse_args(argv):
     if ignored:
         raise plumbing.UsageError(f"{', '.join(sorted(ignored))} does nothing {'with ' + mode if mode else 'for the table'}; "
                                   "drop it (see python bench.py --help)")
+    real = [os.path.realpath(path) for path in args.brp or []]
+    twice = [path for k, path in enumerate(args.brp or []) if real[k] in real[:k]]
+    if twice:
+        raise plumbing.UsageError(f"--brp: {twice[0]} is given twice; each run counts once")
     return args
 
 

@@ -3888,6 +3888,7 @@ def test_bench_precision_and_numerics_run_on_a_saved_state(first_run, capsys):
     ("bench", ["--precision", "--matmul", "bf16"], "--matmul does nothing with --precision"),
     ("bench", ["--precision", "--scaling"], "--precision and --scaling: give one mode at a time"),
     ("bench", ["--matmul", "fp16"], "argument --matmul: invalid choice"),
+    ("bench", ["--brp", "results/a", "results/a/"], "--brp: results/a/ is given twice; each run counts once"),
     ("numerics", ["--threads", "-1"], "--threads must be at least 1, got -1"),
     ("numerics", ["--updates", "0"], "--updates must be at least 1, got 0"),
     ("numerics", ["hand-edited"], "config.json and checkpoint.pt do not make a learner (KeyError 'noise_in_action_units')"),
