@@ -689,8 +689,8 @@ class Run:
                               keep=(lambda r: int(r["generation"]) <= gen) if args.resume else None) if population else None
         if args.matmul == "bf16" and args.device == "cpu" and not cpu_bf16():
             print("--matmul bf16: this CPU has no bf16 matrix units (it lacks amx_bf16 and avx512_bf16), so the "
-                  "learner's matmuls round to bf16 as elsewhere but run slower than fp32 here (a tenth of its speed or less at "
-                  "256-256 on AVX2 EPYCs)", file=sys.stderr, flush=True)
+                  "learner's matmuls round to bf16 as elsewhere but run slower than fp32 here (a tenth of its speed "
+                  "or less at 256-256 on AVX2 EPYCs)", file=sys.stderr, flush=True)
         self.start = time.time() - self.wall_time
         self.rate, self.last_line = RecentRate(steps), time.monotonic()
 

@@ -16,9 +16,9 @@ other settings stops it, with one line, before any job starts. A SLURM job that 
 reaches its time limit requeues itself and resumes (submitit's checkpointing). With the local
 executor the sweep waits for its jobs, then runs plot.py: OUT/results.md and the PNGs, and exits 1
 if a job failed; Ctrl-C there stops each running job after its iteration with a checkpoint, as for
-one run, and a second Ctrl-C quits at once. With SLURM it submits and returns; call it again once the jobs are done for the table.
-A run folder is used by one process at a time: a second sweep over the same folders stops each
-job it starts with one line.
+one run, and a second Ctrl-C quits at once. With SLURM it submits and returns; call it again once
+the jobs are done for the table. A run folder is used by one process at a time: a second sweep
+over the same folders stops each job it starts with one line.
 """
 import contextlib
 import importlib
