@@ -344,7 +344,7 @@ def main(argv=None):
     also = [os.path.realpath(path) for path in args.weights_also]
     if len(set(also)) < len(also):
         usage_error("a run is given twice to --weights-also: each run counts once")
-    weights_only = [load_run(path) for path in args.weights_also]  # all read before any file is written
+    weights_only = [load_run(path, args.until) for path in args.weights_also]  # all read before any file is written
     for run in weights_only:
         if not run["algo"].startswith("bel"):
             usage_error(f"{run['path']} is a {run['algo']} run; --weights-also takes BEL runs, whose centers "
@@ -357,6 +357,9 @@ def main(argv=None):
     for run in loaded:
         if not len(run["returns"]):
             print(f"plot.py: {run['path']} has no evaluation yet; left out", file=sys.stderr)
+        elif args.until is not None and run["steps"][-1] < args.until:
+            print(f"plot.py: {run['path']} ends at {run['steps'][-1]} env steps, before --until {args.until}: read at "
+                  "its last evaluation", file=sys.stderr)
     groups = group_runs(runs)
     text = table(groups)
     try:

@@ -2994,10 +2994,11 @@ def test_plot_groups_runs_and_tables_final_and_best(first_run, seed1_run, tmp_pa
     assert (out / "diversity.png").exists() == has_mpl
 
 
-def test_plot_until_reads_a_run_as_it_stood_then(first_run, tmp_path):
+def test_plot_until_reads_a_run_as_it_stood_then(first_run, tmp_path, capsys):
     """plot.py --until N: the table's final, best and wall time are those of the evaluations whose
     grid step (a multiple of --eval-every) is at most N, taken here by hand from eval.csv; the
-    generations are cut there too, and a bad N gets one line and exit 2."""
+    generations are cut there too, a run that ends before N is read at its end with a line that says
+    so, and a bad N gets one line and exit 2."""
     import plot
     rows = read_eval(first_run)
     every = json.load(open(os.path.join(first_run, "config.json")))["eval_every"]
@@ -3013,6 +3014,15 @@ def test_plot_until_reads_a_run_as_it_stood_then(first_run, tmp_path):
     generation = int(kept[-1]["generation"])
     assert all(int(g["generation"]) <= generation for g in run["generations"]) and run["center"] is None
     assert len(run["generations"]) < len(plot.load_run(first_run)["generations"])
+    total = json.load(open(os.path.join(first_run, "config.json")))["total_steps"]
+    try:
+        plot.main([first_run, "--until", str(10 * total), "--out", str(tmp_path / "past")])
+    except SystemExit as e:  # no matplotlib: the table is written and printed all the same
+        assert e.code == 1
+    out = capsys.readouterr()
+    assert out.err.splitlines()[0] == (f"plot.py: {first_run} ends at {total} env steps, before --until {10 * total}: "
+                                       "read at its last evaluation")
+    assert f"| {total} | {float(rows[-1]['return_mean']):.1f} ± 0.0 |" in out.out
     for bad in ("0", "-5"):
         with pytest.raises(SystemExit) as e:
             plot.main([first_run, "--until", bad, "--out", str(tmp_path)])
