@@ -332,18 +332,16 @@ def main(argv=None):
 
     p.error = lambda message: usage_error(f"{message} (see python plot.py --help)")
     args = p.parse_args(argv)
-    real = [os.path.realpath(path) for path in args.runs]
-    twice = [path for k, path in enumerate(args.runs) if real[k] in real[:k]]
-    if twice:
-        usage_error(f"{twice[0]} is given twice: each run counts once")
+    for paths, where in ((args.runs, ""), (args.weights_also, " to --weights-also")):
+        real = [os.path.realpath(path) for path in paths]
+        twice = [path for k, path in enumerate(paths) if real[k] in real[:k]]
+        if twice:
+            usage_error(f"{twice[0]} is given twice{where}: each run counts once")
     if args.until is not None and args.until <= 0:
         usage_error(f"--until must be a positive number of env steps, got {args.until}")
     for path in args.runs + args.weights_also:
         if not os.path.isdir(path):
             usage_error(f"{path} is not a folder; give run folders written by bel.py or td3_baseline.py")
-    also = [os.path.realpath(path) for path in args.weights_also]
-    if len(set(also)) < len(also):
-        usage_error("a run is given twice to --weights-also: each run counts once")
     weights_only = [load_run(path, args.until) for path in args.weights_also]  # all read before any file is written
     for run in weights_only:
         if not run["algo"].startswith("bel"):

@@ -3140,7 +3140,7 @@ def test_plot_of_bad_options_is_one_line_and_exit_2(first_run, tmp_path, capsys)
     for argv, message in [([str(run / "nope")], f"{run}/nope is not a folder; give run folders written by bel.py or "
                                                  "td3_baseline.py"),
                           ([first_run, "--weights-also"], "argument --weights-also: expected at least one argument"),
-                          ([first_run, "--weights-also", first_run, first_run + "/"], "a run is given twice to --weights-also"),
+                          ([first_run, "--weights-also", first_run, first_run + "/"], f"{first_run}/ is given twice to --weights-also"),
                           ([first_run, "--weights-also", TD3_RESULT], f"{TD3_RESULT} is a td3 run; --weights-also takes BEL runs")]:
         code, err = exit_lines(plot.main, argv + ["--out", str(tmp_path / "out")], capsys)
         assert code == 2 and len(err) == 1 and err[0].startswith(f"plot.py: error: {message}"), err
