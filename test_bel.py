@@ -2518,15 +2518,24 @@ def test_center_stays_bounded_over_many_generations(tmp_path):
     assert max(largest) < 10, largest
 
 
+def member_actors(learner):
+    """Each member's actor weights as flat(Actor) orders them, read off the batched learner (no Actor
+    is built, so the global RNG is not drawn)."""
+    with torch.no_grad():
+        return [torch.cat([t for w, b in zip(learner.actor.weights, learner.actor.biases)
+                           for t in (w[i].T.flatten(), b[i, 0].flatten())]).clone() for i in range(learner.n)]
+
+
 class LoopTrace:
     """Spies on what bel.train hands from one component to the next, recording each value as it
     passes: the noisy roll-outs (actor, return, transitions), the actor loss and step count given
-    to TD3.train, the center BRP perturbs and the children it returns, the actors set on the
+    to TD3.train and every member's actor before and after it, the center BRP perturbs and the children it returns, the actors set on the
     learner, the BTT targets drawn and the actors evaluated, and BRP's states, Sens, step and when
     it ran. Each spy calls the real function."""
 
     def __init__(self, monkeypatch):
         self.rollouts, self.trains, self.brp_centers, self.btt_targets, self.evaluated = [], [], [], [], []
+        self.trained = []  # per TD3.train call: every member's actor (flat) before it and after it
         self.children, self.actors_set, self.brp_states, self.brp_at, self.brp_sens, self.brp_steps = [], [], [], [], [], []
         real_rollout, real_train, real_brp, real_set = bel.rollout, td3.TD3.train, bel.brp, td3.TD3.set_actors
         real_targets, real_evaluate = bel.stratified_targets, plumbing.evaluate
@@ -2539,7 +2548,10 @@ class LoopTrace:
 
         def train(learner, buffer, n_steps, actor_loss=None, generator=None, progress=None):
             self.trains.append((n_steps, actor_loss))
-            return real_train(learner, buffer, n_steps, actor_loss, generator, progress)
+            before = member_actors(learner)
+            out = real_train(learner, buffer, n_steps, actor_loss, generator, progress)
+            self.trained.append((before, member_actors(learner)))
+            return out
 
         def perturb_center(center, states, *a, **k):
             self.brp_centers.append(copy.deepcopy(center))
@@ -2606,8 +2618,9 @@ def test_the_loop_hands_each_component_the_right_values(tmp_path, monkeypatch):
     saved; BRP's offspring are the learners' new actors; once a center
     exists, the actor loss given to TD3.train is eq. 8 toward that center with the BTT targets
     drawn at its tell; before, eq. 4 (no loss given); every iteration trains lambda x the mean
-    length of the last roll-outs; every offspring explores from its own env state with its own
-    noise; and every offspring's episode lands in the shared buffer, in order."""
+    length of the last roll-outs, starting from BRP's offspring, and the actors rolled out are the
+    members' actors as that training left them; every offspring explores from its own env state with
+    its own noise; and every offspring's episode lands in the shared buffer, in order."""
     trace, agents = LoopTrace(monkeypatch), []
     real_td3 = bel.TD3
     monkeypatch.setattr(bel, "TD3", lambda *a, **k: agents.append(real_td3(*a, **k)) or agents[-1])
@@ -2638,6 +2651,10 @@ def test_the_loop_hands_each_component_the_right_values(tmp_path, monkeypatch):
                                    rtol=1e-4, atol=1e-6)
         torch.testing.assert_close(trace.evaluated[k + 1].double(), theta, rtol=1e-6, atol=1e-6)
         assert all(torch.equal(a, c) for a, c in zip(trace.actors_set[k], trace.children[k]))
+        before, after = trace.trained[k]
+        for i, (actor, _, _) in enumerate(episodes):
+            assert torch.equal(flat(actor), after[i]) and not torch.allclose(flat(actor), before[i])
+            assert k == 0 or torch.equal(before[i], trace.children[k - 1][i])
         with torch.no_grad():  # the noise added at each step, where the action was not clipped to the bounds
             noise = [rows[:200, 17:23] - actor(rows[:200, :17]) for actor, _, rows in episodes]
         inside = [rows[:200, 17:23].abs() < 1 for _, _, rows in episodes]
@@ -2743,14 +2760,16 @@ def test_the_ensemble_evaluates_its_fittest_offspring(tmp_path, monkeypatch):
 
 def test_distillation_is_handed_the_rolled_out_offspring_and_their_returns(tmp_path, monkeypatch):
     """--recombine distill (Figure 3's ablation) runs end to end: eq. 9 gets the offspring rolled out
-    in that generation, in order, with the returns of their own roll-outs, and its student becomes
-    the center BRP perturbs."""
+    in that generation, in order, with the returns of their own roll-outs; its student starts from
+    the center (first the random actor of the init seed, built here) and becomes the center BRP
+    perturbs."""
     trace, handed = LoopTrace(monkeypatch), []
     real_distill = bel.distill
 
     def distill(center, actors, returns, states, **k):
+        given = flat(center)
         student = real_distill(center, actors, returns, states, **k)
-        handed.append(([flat(a) for a in actors], list(returns), flat(student)))
+        handed.append((given, [flat(a) for a in actors], list(returns), flat(student)))
         return student
 
     monkeypatch.setattr(bel, "distill", distill)
@@ -2760,10 +2779,13 @@ def test_distillation_is_handed_the_rolled_out_offspring_and_their_returns(tmp_p
     assert len(handed) == len(iterations) == 2
     assert int(read_eval(run_dir)[-1]["generation"]) == 2
     assert [r["generation"] for r in read_rows(run_dir, "population.csv") if r["brp_target"]] == ["1"] * n
-    for (actors, returns, student), episodes, center in zip(handed, iterations, trace.brp_centers):
+    torch.manual_seed(plumbing.stream_seeds(0, n)[2 * n])  # the init seed
+    starts = [flat(Actor(17, 6, -np.ones(6), np.ones(6), (16, 16)))] + [flat(c) for c in trace.brp_centers[:-1]]
+    for (given, actors, returns, student), episodes, center, start in zip(handed, iterations, trace.brp_centers, starts):
         assert returns == [ret for _, ret, _ in episodes]
         assert all(torch.equal(a, flat(e[0])) for a, e in zip(actors, episodes))
-        assert torch.equal(flat(center), student)
+        assert torch.equal(given, start) and not any(torch.allclose(given, a) for a in actors)
+        assert torch.equal(flat(center), student) and not torch.allclose(student, given)
 
 
 @pytest.fixture(scope="module")
