@@ -856,7 +856,8 @@ def test_perturb_draws_a_new_direction_when_a_search_runs_out():
     """Algorithm 1 line 4 again: a direction whose search ends outside the band within max_evals
     forward passes (here the first 20 divergences are made too large) is replaced by the next z of
     the stream, and the offspring lies along that z within eps; a budget run out along every
-    direction raises RuntimeError, having drawn exactly `directions` z."""
+    direction raises RuntimeError, having drawn exactly `directions` z and made exactly
+    `max_evals` forward passes along each."""
     actor = random_mlp(21, 2, nn.ReLU, False)
     states = torch.randn(64, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(22))
     sens = brute_force_sensitivity(actor, states)
@@ -878,10 +879,11 @@ def test_perturb_draws_a_new_direction_when_a_search_runs_out():
     after = torch.Generator().set_state(g.get_state())
     for _ in range(3):
         torch.randn(sens.shape, generator=after, dtype=torch.float64)
+    calls.clear()
     with pytest.raises(RuntimeError, match="could not reach divergence 0.3 .* along 3 random directions"):
         brp.perturb(actor, states, 0.3, eps=1e-4, generator=g, max_evals=20, directions=3,
-                    metric=lambda a, b: torch.tensor(1.0))
-    assert torch.equal(g.get_state(), after.get_state())
+                    metric=lambda a, b: calls.append(1) or torch.tensor(1.0))
+    assert torch.equal(g.get_state(), after.get_state()) and len(calls) == 3 * 20
 
 
 def test_perturb_target_zero_is_exact_copy():
@@ -907,9 +909,10 @@ def check_stratified(targets, n, max_delta, floor=0.01):
         assert lo - 1e-12 <= t <= hi + 1e-12, (j, t, lo, hi)
 
 
-@pytest.mark.parametrize("n,max_delta,seed", [(5, 0.1, 0), (5, 0.1, 1), (4, 0.5, 2), (5, 0.02, 3), (3, 1.0, 4)])
+@pytest.mark.parametrize("n,max_delta,seed", [(5, 0.1, 0), (5, 0.1, 1), (4, 0.5, 2), (5, 0.02, 3), (3, 1.0, 4), (5, 0.01, 5)])
 def test_brp_offspring_and_stratified_targets(n, max_delta, seed):
-    """Algorithm 1: n offspring, targets stratified-uniform on [0, Delta_max], each reached within eps."""
+    """Algorithm 1: n offspring, targets stratified-uniform on [0, Delta_max], each reached within eps
+    (at Delta_max = 0.01, the authors' floor, the targets keep their spread: no clip)."""
     center = td3_actor(30 + seed, hidden=(32, 32))
     g = torch.Generator().manual_seed(seed)
     states = torch.randn(64, 17, generator=g)
@@ -941,6 +944,45 @@ def test_brp_offspring_have_independent_directions(monkeypatch):
     same, targets = brp.brp(center, states, 3, 0.3, generator=torch.Generator().manual_seed(2))
     assert targets == [0.05] * 3
     assert not any(torch.equal(flat(same[i]), flat(same[j])) for i in range(3) for j in range(i))
+
+
+@pytest.mark.parametrize("step, scale_of", [
+    ("literal", lambda sens: torch.where(sens > 0, 1 / sens, torch.zeros_like(sens))),
+    ("authors", lambda sens: 1 / (0.1 * 64 * sens + 1)),  # 0.1 x the 64 states
+    ("floor", lambda sens: torch.where(sens > 0, 1 / sens.clamp(min=0.01), torch.ones_like(sens)))])
+def test_brp_gives_every_offspring_the_step_form_it_is_given(step, scale_of):
+    """brp(step=...) makes each offspring theta + r_i z_i * scale(Sens) in that form (scales written
+    here): divided by the scale, the step is r_i z_i, z_i ~ N(0, I), so over the ~5000 moved parameters
+    its kurtosis is a Gaussian's 3; another form multiplies z by a ratio of scales spanning orders of
+    magnitude on this actor and gives a heavy tail. With the literal step a dead unit stays put."""
+    torch.manual_seed(5)
+    actor = nn.Sequential(nn.Linear(8, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 3)).double()
+    with torch.no_grad():
+        actor[0].bias[2] = -1e3  # hidden unit 2 is dead on every state
+    states = torch.randn(64, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+    sens = brute_force_sensitivity(actor, states)
+    scale = scale_of(sens)
+    moved = scale > 0
+    offspring, _ = brp.brp(actor, states, 3, 0.2, generator=torch.Generator().manual_seed(7), step=step, sens=sens)
+    for child in offspring:
+        delta = flat(child) - flat(actor)
+        assert (delta[~moved] == 0).all()
+        v = delta[moved] / scale[moved]
+        kurtosis = ((v - v.mean()) ** 4).mean() / v.var() ** 2
+        assert 2.7 < kurtosis < 3.3, kurtosis.item()
+
+
+def test_brp_without_sens_takes_eq5_on_all_its_states():
+    """Algorithm 1 line 2 inside brp: without `sens`, the offspring are those made with eq. 5 by
+    brute force on every one of the states (same generator), in float64."""
+    center = td3_actor(45, hidden=(16, 16)).double()
+    states = torch.randn(32, 17, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    a, targets_a = brp.brp(center, states, 3, 0.3, generator=torch.Generator().manual_seed(1))
+    b, targets_b = brp.brp(center, states, 3, 0.3, generator=torch.Generator().manual_seed(1),
+                           sens=brute_force_sensitivity(center, states))
+    assert targets_a == targets_b
+    for x, y in zip(a, b):
+        torch.testing.assert_close(flat(x), flat(y), rtol=1e-9, atol=1e-12)
 
 
 def test_perturb_rejects_bad_arguments():
