@@ -742,20 +742,32 @@ def test_perturb_reaches_target_divergence(actor_index, name, eps_index, eps):
         assert_unchanged(actor, before)
 
 
-@pytest.mark.parametrize("step, scale_of", [
-    ("literal", lambda sens: [1 / x if x > 0 else 0.0 for x in sens]),
-    ("authors", lambda sens: [1 / (0.1 * 64 * x + 1) for x in sens]),  # 0.1 x the 64 states
-    ("floor", lambda sens: [1 / max(x, 0.01) if x > 0 else 1.0 for x in sens])])
+# Eq. 6's factor in each form, per entry, on 64 states: 1 / Sens as printed (0 where Sens = 0), the
+# authors' 1 / (0.1 N Sens + 1), and SM-G-SUM's 1 / max(Sens, 0.01) (1 at Sens = 0).
+STEP_SCALES = [
+    ("literal", lambda sens: torch.where(sens > 0, 1 / sens, torch.zeros_like(sens))),
+    ("authors", lambda sens: 1 / (0.1 * 64 * sens + 1)),
+    ("floor", lambda sens: torch.where(sens > 0, 1 / sens.clamp(min=0.01), torch.ones_like(sens)))]
+
+
+def dead_unit_case(sizes):
+    """A float64 ReLU MLP of these sizes whose hidden unit 2 is dead on every state, 64 states, and
+    eq. 5 by brute force."""
+    torch.manual_seed(5)
+    layers = [m for a, b in zip(sizes, sizes[1:]) for m in (nn.Linear(a, b), nn.ReLU())][:-1]
+    actor = nn.Sequential(*layers).double()
+    with torch.no_grad():
+        actor[0].bias[2] = -1e3
+    states = torch.randn(64, sizes[0], dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+    return actor, states, brute_force_sensitivity(actor, states)
+
+
+@pytest.mark.parametrize("step, scale_of", STEP_SCALES)
 def test_perturb_direction_is_r_z_times_the_step_scale(step, scale_of):
     """Eq. 6: child = theta + r z * scale(Sens), z ~ N(0, I), one r for every parameter, with scale
     1 / Sens as printed (parameters with sens = 0, here a dead ReLU unit's, stay put), the authors'
     1 / (0.1 N Sens + 1) on N states, or SM-G-SUM's 1 / max(Sens, 0.01) (1 at Sens = 0); scales written per entry here."""
-    torch.manual_seed(5)
-    actor = nn.Sequential(nn.Linear(4, 6), nn.ReLU(), nn.Linear(6, 6), nn.ReLU(), nn.Linear(6, 2)).double()
-    with torch.no_grad():
-        actor[0].bias[2] = -1e3  # hidden unit 2 is dead on every state
-    states = torch.randn(64, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
-    sens = brute_force_sensitivity(actor, states)
+    actor, states, sens = dead_unit_case([4, 6, 6, 2])
     # Indices of the dead unit's incoming weights, its bias, and its outgoing weights.
     n_w1, n_b1 = actor[0].weight.numel(), actor[0].bias.numel()
     w1_idx = torch.arange(2 * 4, 3 * 4)
@@ -770,7 +782,7 @@ def test_perturb_direction_is_r_z_times_the_step_scale(step, scale_of):
     child = brp.perturb(actor, states, 0.3, eps=1e-4, generator=g, step=step)
     delta = flat(child) - theta
     assert torch.isfinite(delta).all()
-    scale = torch.tensor(scale_of(sens.tolist()), dtype=torch.float64)
+    scale = scale_of(sens)
     moved = scale > 0
     if step == "literal":
         assert (delta[dead] == 0).all()
@@ -946,21 +958,13 @@ def test_brp_offspring_have_independent_directions(monkeypatch):
     assert not any(torch.equal(flat(same[i]), flat(same[j])) for i in range(3) for j in range(i))
 
 
-@pytest.mark.parametrize("step, scale_of", [
-    ("literal", lambda sens: torch.where(sens > 0, 1 / sens, torch.zeros_like(sens))),
-    ("authors", lambda sens: 1 / (0.1 * 64 * sens + 1)),  # 0.1 x the 64 states
-    ("floor", lambda sens: torch.where(sens > 0, 1 / sens.clamp(min=0.01), torch.ones_like(sens)))])
+@pytest.mark.parametrize("step, scale_of", STEP_SCALES)
 def test_brp_gives_every_offspring_the_step_form_it_is_given(step, scale_of):
     """brp(step=...) makes each offspring theta + r_i z_i * scale(Sens) in that form (scales written
     here): divided by the scale, the step is r_i z_i, z_i ~ N(0, I), so over the ~5000 moved parameters
     its kurtosis is a Gaussian's 3; another form multiplies z by a ratio of scales spanning orders of
     magnitude on this actor and gives a heavy tail. With the literal step a dead unit stays put."""
-    torch.manual_seed(5)
-    actor = nn.Sequential(nn.Linear(8, 64), nn.ReLU(), nn.Linear(64, 64), nn.ReLU(), nn.Linear(64, 3)).double()
-    with torch.no_grad():
-        actor[0].bias[2] = -1e3  # hidden unit 2 is dead on every state
-    states = torch.randn(64, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
-    sens = brute_force_sensitivity(actor, states)
+    actor, states, sens = dead_unit_case([8, 64, 64, 3])
     scale = scale_of(sens)
     moved = scale > 0
     offspring, _ = brp.brp(actor, states, 3, 0.2, generator=torch.Generator().manual_seed(7), step=step, sens=sens)
