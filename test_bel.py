@@ -3236,13 +3236,15 @@ def test_plot_counts_a_seed_once(first_run, tmp_path, capsys):
 
 
 def fake_run(root, seed, steps, returns, wall=600.0, **settings):
-    """A run folder with only what plot.py reads: config.json and eval.csv."""
+    """A run folder with only what plot.py reads: config.json and eval.csv (`wall`: the wall time of
+    every row, or a list of one per row)."""
     path = root / f"seed{seed}-{len(os.listdir(root))}"
     path.mkdir()
     config = {"env": "Pendulum-v1", "algo": "td3", "seed": seed, "eval_every": 100, "lr": 3e-4, **settings}
     (path / "config.json").write_text(json.dumps(config))
+    walls = wall if isinstance(wall, list) else [wall] * len(steps)
     lines = ["steps,generation,updates,wall_time,update_time,return_mean,return_std"]
-    lines += [f"{s},0,0,{wall},0,{r},0" for s, r in zip(steps, returns)]
+    lines += [f"{s},0,0,{w},0,{r},0" for s, r, w in zip(steps, returns, walls)]
     (path / "eval.csv").write_text("\n".join(lines) + "\n")
     return str(path)
 
@@ -3284,6 +3286,33 @@ def test_plot_labels_the_last_evaluation_by_the_runs_total_steps(tmp_path):
     cells = [c.strip() for c in plot.table(plot.group_runs([run])).splitlines()[2].split("|")[1:-1]]
     assert cells[3:5] == ["1400", "4.0 ± 0.0"]
     assert plot.load_run(path, until=1300)["steps"].tolist() == [400, 800, 1200]
+
+
+def test_plot_rows_per_env_read_on_the_eval_grid(tmp_path):
+    """Evaluations come a little past the multiples of --eval-every: --until 300 keeps the one of the
+    300 mark (at 318 env steps) and none after; a last evaluation exactly at --total-steps is labelled
+    by it; a row's wall time is its runs' last evaluation's; runs of two envs make one row each, with
+    their own seeds' mean and population std (written here with statistics)."""
+    import statistics
+    import plot
+    path = fake_run(tmp_path, 0, [105, 212, 318, 407], [1.0, 5.0, 3.0, 9.0], wall=[60.0, 600.0, 3600.0, 7200.0])
+
+    def cells(runs, row=0):
+        return [c.strip() for c in plot.table(plot.group_runs(runs)).splitlines()[2 + row].split("|")[1:-1]]
+
+    run = plot.load_run(path, until=300)
+    assert run["steps"].tolist() == [100, 200, 300]
+    assert cells([run])[3:6] == ["300", "3.0 ± 0.0", "5.0 ± 0.0"] and cells([run])[7] == plot.format_hours(3600.0)
+    assert cells([plot.load_run(path)])[7] == plot.format_hours(7200.0) != plot.format_hours(3600.0)
+    exact = fake_run(tmp_path, 1, [400, 812, 1203, 1400], [1.0, 2.0, 3.0, 4.0], eval_every=400, total_steps=1400)
+    assert plot.load_run(exact)["steps"].tolist() == [400, 800, 1200, 1400]
+    finals = {"Pendulum-v1": [-150.0, -250.0], "Hopper-v4": [900.0, 1500.0]}
+    runs = [plot.load_run(fake_run(tmp_path, seed, [100, 200], [0.0, finals[env][seed]], env=env))
+            for env in finals for seed in (0, 1)]
+    rows = {cells(runs, k)[0]: cells(runs, k) for k in range(2)}
+    assert len(plot.table(plot.group_runs(runs)).splitlines()) == 4 and set(rows) == set(finals)
+    for env, f in finals.items():
+        assert rows[env][4] == f"{statistics.mean(f):.1f} ± {statistics.pstdev(f):.1f}"
 
 
 class KeepAxes:
