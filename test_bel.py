@@ -3065,7 +3065,7 @@ def test_plot_groups_runs_and_tables_final_and_best(first_run, seed1_run, tmp_pa
 def test_plot_until_reads_a_run_as_it_stood_then(first_run, tmp_path, capsys):
     """plot.py --until N: the table's final, best and wall time are those of the evaluations whose
     grid step (a multiple of --eval-every) is at most N, taken here by hand from eval.csv; the
-    generations are cut there too, a run that ends before N is read at its end with a line that says
+    generations and offspring are those logged by that evaluation's env step, a run that ends before N is read at its end with a line that says
     so, and a bad N gets one line and exit 2."""
     import plot
     rows = read_eval(first_run)
@@ -3079,9 +3079,11 @@ def test_plot_until_reads_a_run_as_it_stood_then(first_run, tmp_path, capsys):
     assert cells[3] == str(int(kept[-1]["steps"]) // every * every)
     assert cells[4:6] == [f"{returns[-1]:.1f} ± 0.0", f"{max(returns):.1f} ± 0.0"]
     assert cells[7] == plot.format_hours(float(kept[-1]["wall_time"]))
-    generation = int(kept[-1]["generation"])
-    assert all(int(g["generation"]) <= generation for g in run["generations"]) and run["center"] is None
-    assert len(run["generations"]) < len(plot.load_run(first_run)["generations"])
+    logged = [int(g["env_steps"]) for g in read_rows(first_run, "generations.csv")]
+    assert [int(g["env_steps"]) for g in run["generations"]] == [s for s in logged if s <= int(kept[-1]["steps"])]
+    assert 0 < len(run["generations"]) < len(logged) and run["center"] is None
+    n = json.load(open(os.path.join(first_run, "config.json")))["n_offspring"]  # a tell logs n offspring, one center
+    assert len(run["population"]) == n * len(run["generations"])
     total = json.load(open(os.path.join(first_run, "config.json")))["total_steps"]
     try:
         plot.main([first_run, "--until", str(10 * total), "--out", str(tmp_path / "past")])
@@ -3357,6 +3359,38 @@ def test_plot_draws_the_curve_and_the_divergences_it_reads(tmp_path):
     kept = [row for row in population if row[3] != ""]
     assert brp_ax.collections[0].get_offsets().tolist() == [[a, b] for _, a, b, _, _ in kept]
     assert btt_ax.collections[0].get_offsets().tolist() == [[c, d] for _, _, _, c, d in kept]
+    plt.close("all")
+
+
+def test_plot_draws_the_centers_largest_weight(tmp_path):
+    """center_weights.png: a run with generations.csv is a line of the largest center_max_w column per
+    generation (the layer holding it differs from row to row here); one with only center.pt is a point
+    at its largest |entry| of a weight matrix (a negative one here; a larger bias left out)."""
+    import plot
+    gens = [(10, 1.5, 0.2, 3.0), (20, 4.0, 0.5, 2.0), (30, 0.1, 6.0, 5.0)]
+    bel_settings = {"algo": "bel", "brp_max_delta": 0.1, "alpha": 1.0, "recombine": "linear", "brp_step": "authors"}
+    with_gens = fake_run(tmp_path, 0, [10, 30], [1.0, 2.0], **bel_settings)
+    lines = ["generation,env_steps,center_max_w1,center_max_w2,center_max_w3"]
+    lines += [f"{k + 1},{s},{a},{b},{c}" for k, (s, a, b, c) in enumerate(gens)]
+    (tmp_path / os.path.basename(with_gens) / "generations.csv").write_text("\n".join(lines) + "\n")
+    only_center = fake_run(tmp_path, 1, [10, 30], [1.0, 2.0], total_steps=30, **bel_settings)
+    actor = nn.Sequential(nn.Linear(3, 4), nn.ReLU(), nn.Linear(4, 2))
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.uniform_(-1, 1)
+        actor[0].weight[1, 2], actor[2].bias[0] = -7.5, 100.0
+    torch.save(actor.state_dict(), os.path.join(only_center, "center.pt"))
+    runs = [plot.load_run(p) for p in (with_gens, only_center)]
+    assert runs[1]["center"] == 7.5
+    matplotlib = pytest.importorskip("matplotlib")
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    kept_plt = KeepAxes(plt)
+    assert plot.plot_center_weights(kept_plt, runs, str(tmp_path / "center_weights.png"))
+    ax, = kept_plt.axes[0]
+    x, y = ax.lines[0].get_data()
+    assert list(x) == [s for s, *_ in gens] and list(y) == [max(w) for _, *w in gens]
+    assert ax.collections[0].get_offsets().tolist() == [[30, 7.5]]
     plt.close("all")
 
 
