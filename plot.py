@@ -3,6 +3,7 @@
 weight against env steps (what BRP's step does to it).
 
     python plot.py runs/* [--out results] [--until ENV_STEPS] [--weights-also OLDER_RUNS...]
+    python plot.py runs/* --compare bel td3-ensemble [--thresholds 3000,5000] [--until ENV_STEPS]
 
 Runs are grouped by env and algorithm (config.json), and the seeds of a group must share their
 settings (hidden sizes, lambda, lr, ...); curves are mean +- std over seeds. The
@@ -238,6 +239,42 @@ def table(groups):
     return "\n".join(lines)
 
 
+def compare(groups, a, b, thresholds=()):
+    """Label a against label b on each env where both ran, as the README's claims read them: at how
+    many evaluations that both have a's seed mean is above b's (strictly), and the same seed for seed;
+    Welch's t of the finals (sample variances, where each has two seeds or more); and, per seed, the
+    first evaluation at or above each threshold. Lines of text."""
+    def above(x, y):  # at the steps both evaluated
+        steps = np.intersect1d(x[0], y[0])
+        return f"{int((x[1][np.isin(x[0], steps)] > y[1][np.isin(y[0], steps)]).sum())} of {len(steps)}"
+
+    def first(run, th):
+        k = next((k for k, v in zip(run["steps"].tolist(), run["returns"]) if v >= th), None)
+        return "never" if k is None else f"{k // 1000}k" if k % 1000 == 0 else str(k)
+
+    lines = []
+    for env in sorted({e for e, _ in groups}):
+        if (env, a) not in groups or (env, b) not in groups:
+            continue
+        ra, rb = groups[(env, a)], groups[(env, b)]
+        line = f"{env}: {a} above {b} at {above(curve(ra), curve(rb))} evaluations (seed means)"
+        seeds = sorted({r["seed"] for r in ra} & {r["seed"] for r in rb})
+        pairs = [tuple(next(r for r in runs if r["seed"] == s) for runs in (ra, rb)) for s in seeds]
+        if len(seeds) > 1:
+            line += (f"; seed for seed ({format_seeds(seeds)}): "
+                     + " / ".join(above((x["steps"], x["returns"]), (y["steps"], y["returns"])) for x, y in pairs))
+        lines.append(line)
+        fa, fb = np.array([r["returns"][-1] for r in ra]), np.array([r["returns"][-1] for r in rb])
+        line = f"{env}: finals {fa.mean():.1f} ± {fa.std():.1f} against {fb.mean():.1f} ± {fb.std():.1f}"
+        if len(fa) > 1 and len(fb) > 1:
+            line += f", Welch's t {(fa.mean() - fb.mean()) / math.sqrt(fa.var(ddof=1) / len(fa) + fb.var(ddof=1) / len(fb)):.2f}"
+        lines.append(line)
+        for s, (x, y) in zip(seeds, pairs) if thresholds else ():
+            lines.append(f"{env}, seed {s}: first at or above {' / '.join(f'{th:g}' for th in thresholds)}: "
+                         f"{a} {' / '.join(first(x, th) for th in thresholds)}, {b} {' / '.join(first(y, th) for th in thresholds)}")
+    return lines
+
+
 def plot_curves(plt, groups, path):
     envs = sorted({env for env, _ in groups})
     fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.6), squeeze=False)
@@ -325,6 +362,12 @@ def main(argv=None):
     p.add_argument("--until", type=int, default=None, metavar="ENV_STEPS",
                    help="read the runs as they stood at this many env steps (their evaluations up to that grid "
                         "step): runs of different lengths compared at one budget")
+    p.add_argument("--compare", nargs=2, metavar=("LABEL", "OTHER"),
+                   help="print how the row LABEL (e.g. 'bel') compares with OTHER (e.g. 'td3-ensemble') on each env "
+                        "instead of the table: evaluations with the higher seed mean, Welch's t of the finals; "
+                        "writes no file")
+    p.add_argument("--thresholds", default=None, metavar="R1,R2,...",
+                   help="with --compare: the first evaluation of each seed at or above each of these returns")
 
     def usage_error(message):  # one line, as every script here
         print(f"plot.py: error: {message}", file=sys.stderr)
@@ -339,6 +382,14 @@ def main(argv=None):
             usage_error(f"{twice[0]} is given twice{where}: each run counts once")
     if args.until is not None and args.until <= 0:
         usage_error(f"--until must be a positive number of env steps, got {args.until}")
+    if args.thresholds is not None and not args.compare:
+        usage_error("--thresholds goes with --compare LABEL OTHER")
+    try:
+        thresholds = [finite(x) for x in args.thresholds.split(",")] if args.thresholds is not None else []
+    except ValueError:
+        usage_error(f"--thresholds takes returns separated by commas, such as 3000,5000, got {args.thresholds!r}")
+    if args.compare and args.weights_also:
+        usage_error("--weights-also goes with the plots, not with --compare")
     for path in args.runs + args.weights_also:
         if not os.path.isdir(path):
             usage_error(f"{path} is not a folder; give run folders written by bel.py or td3_baseline.py")
@@ -359,6 +410,13 @@ def main(argv=None):
             print(f"plot.py: {run['path']} ends at {run['steps'][-1]} env steps, before --until {args.until}: read at "
                   "its last evaluation", file=sys.stderr)
     groups = group_runs(runs)
+    if args.compare:
+        lines = compare(groups, *args.compare, thresholds)
+        if not lines:
+            labels = ", ".join(sorted({f"'{algo}'" for _, algo in groups}))
+            usage_error(f"no env has both {args.compare[0]!r} and {args.compare[1]!r} among these runs; their rows: {labels}")
+        print("\n".join(lines))
+        return
     text = table(groups)
     try:
         os.makedirs(args.out, exist_ok=True)

@@ -3317,6 +3317,50 @@ def test_plot_rows_per_env_read_on_the_eval_grid(tmp_path):
         assert rows[env][4] == f"{statistics.mean(f):.1f} ± {statistics.pstdev(f):.1f}"
 
 
+def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_threshold(tmp_path, capsys):
+    """plot.py --compare A B, against counts and formulas written here: the evaluations (at the steps
+    both rows have) where A's seed mean is strictly above B's, the same per seed, Welch's t of the
+    finals (statistics.variance, ddof 1), and each seed's first evaluation at or above a threshold;
+    it writes no file. Rows that share no env, and --thresholds without --compare or not numbers:
+    one line, exit 2."""
+    import statistics
+    import plot
+    steps = {0: [100, 200, 300, 400], 1: [100, 300, 400]}  # B's seed 1 on another grid
+    a = {0: dict(zip(steps[0], [1.0, 5.0, 7.0, 9.0])), 1: dict(zip(steps[0], [3.0, 2.0, 6.0, 12.0]))}
+    b = {0: dict(zip(steps[0], [2.0, 3.0, 6.0, 8.0])), 1: dict(zip(steps[1], [2.0, 6.5, 13.0]))}
+    for seed in (0, 1):
+        fake_run(tmp_path, seed, list(a[seed]), list(a[seed].values()), algo="td3", lr=1e-3)
+        fake_run(tmp_path, seed, list(b[seed]), list(b[seed].values()), algo="td3-ensemble", lr=1e-3, n_offspring=5)
+    runs = [str(tmp_path / d) for d in sorted(os.listdir(tmp_path))]
+    out, thresholds = tmp_path / "out", [6.0, 6.5, 10.0]
+    plot.main(runs + ["--compare", "td3", "td3-ensemble", "--thresholds", "6,6.5,10", "--out", str(out)])
+    lines = capsys.readouterr().out.splitlines()
+    assert not out.exists()
+    common = set.intersection(*(set(r) for r in (*a.values(), *b.values())))
+    above = sum(statistics.mean(a[s][k] for s in a) > statistics.mean(b[s][k] for s in b) for k in common)
+    per_seed = [sum(a[s][k] > v for k, v in b[s].items()) for s in (0, 1)]
+    assert lines[0] == (f"Pendulum-v1: td3 above td3-ensemble at {above} of {len(common)} evaluations (seed means); "
+                        f"seed for seed (0-1): {per_seed[0]} of 4 / {per_seed[1]} of 3")
+    fa, fb = [a[s][400] for s in (0, 1)], [b[s][400] for s in (0, 1)]
+    t = (statistics.mean(fa) - statistics.mean(fb)) / math.sqrt(statistics.variance(fa) / 2 + statistics.variance(fb) / 2)
+    assert lines[1] == (f"Pendulum-v1: finals {statistics.mean(fa):.1f} ± {statistics.pstdev(fa):.1f} against "
+                        f"{statistics.mean(fb):.1f} ± {statistics.pstdev(fb):.1f}, Welch's t {t:.2f}")
+
+    def first(returns):
+        return " / ".join(next((str(s) for s, v in returns.items() if v >= th), "never") for th in thresholds)
+
+    assert lines[2:] == [f"Pendulum-v1, seed {s}: first at or above 6 / 6.5 / 10: td3 {first(a[s])}, td3-ensemble {first(b[s])}"
+                         for s in (0, 1)]
+    assert (above, per_seed, first(b[0]), first(b[1])) == (1, [3, 1], "300 / 400 / never", "300 / 300 / 400")  # ties in
+    for argv, message in [(["--compare", "td3", "bel"], "no env has both 'td3' and 'bel' among these runs; their rows: "
+                                                          "'td3', 'td3-ensemble'"),
+                          (["--thresholds", "6"], "--thresholds goes with --compare LABEL OTHER"),
+                          (["--compare", "td3", "td3-ensemble", "--thresholds", "6,x"],
+                           "--thresholds takes returns separated by commas, such as 3000,5000, got '6,x'")]:
+        code, err = exit_lines(plot.main, runs + argv + ["--out", str(out)], capsys)
+        assert code == 2 and err == [f"plot.py: error: {message}"] and not out.exists()
+
+
 class KeepAxes:
     """matplotlib.pyplot for plot.py's drawing functions, keeping the axes of each figure made."""
 
@@ -3461,6 +3505,33 @@ def test_results_readme_weights_table_is_what_its_command_prints():
     folders = ("halfcheetah-64-100k", "halfcheetah-64-1m", "halfcheetah-256-1m", "walker2d-64-1m", "figure3a", "figure3bc",
                "control-50k")
     assert rows == sorted(r for r in printed if r.split("/")[0][3:] in folders)
+
+
+def test_readme_comparisons_are_what_plot_compare_prints():
+    """The plot.py --compare commands the READMEs give, run as written, print the comparisons their
+    claims cite: item b's evaluations above and who reaches each return first, seed for seed; item
+    f's evaluations above (same seed too) and Welch's t."""
+    readme, results = (open(os.path.join(HERE, *p)).read() for p in (["README.md"], ["results", "README.md"]))
+
+    def run(text, anchor):
+        command = text[text.index(anchor):].split("`", 2)[1]
+        proc = subprocess.run(["bash", "-c", command], cwd=HERE, capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0 and command.startswith("python plot.py "), proc.stderr[-2000:]
+        return proc.stdout.splitlines()
+
+    b = run(readme, "e.g. item b's ")
+    above = re.search(r"above td3-ensemble at (\d+ of \d+) evaluations", b[0]).group(1)
+    assert f"BEL's mean above at {above} evaluations" in readme
+    firsts = [[[int(x[:-1]) for x in part.rsplit(" ", 5)[1:] if x != "/"] for part in line.split(": ", 2)[2].split(", ")]
+              for line in b[2:]]
+    ahead = collections.Counter("bel" if x < y else "td3-ensemble" if y < x else "level"
+                                for bel, ens in firsts for x, y in zip(bel, ens))
+    assert f"BEL in {ahead['bel']} of 9 pairs, TD3-Ensemble in {ahead['td3-ensemble']}, level in {ahead['level']}" in readme
+    f = run(results, "e.g. item f against item b's control: ")
+    above, *seeds = re.findall(r"(\d+) of 100", f[0])
+    assert f"above the mean at {above} of 100 (same seed: {seeds[0]}, {seeds[1]} and {seeds[2]})" in readme
+    assert re.search(rf"Welch's t [\d.]+ and {re.escape(f[1].rsplit(' ', 1)[1])}\)", readme)
+
 
 def github_anchors(text):
     """The ids GitHub gives a markdown file's headings: lower case, punctuation but - dropped, spaces
