@@ -390,6 +390,8 @@ def main(argv=None):
         usage_error(f"--thresholds takes returns separated by commas, such as 3000,5000, got {args.thresholds!r}")
     if args.compare and args.weights_also:
         usage_error("--weights-also goes with the plots, not with --compare")
+    if args.compare and args.compare[0] == args.compare[1]:
+        usage_error(f"--compare takes two different rows, got {args.compare[0]!r} twice")
     for path in args.runs + args.weights_also:
         if not os.path.isdir(path):
             usage_error(f"{path} is not a folder; give run folders written by bel.py or td3_baseline.py")

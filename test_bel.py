@@ -3321,8 +3321,8 @@ def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_thresho
     """plot.py --compare A B, against counts and formulas written here: the evaluations (at the steps
     both rows have) where A's seed mean is strictly above B's, the same per seed, Welch's t of the
     finals (statistics.variance, ddof 1), and each seed's first evaluation at or above a threshold;
-    it writes no file. Rows that share no env, and --thresholds without --compare or not numbers:
-    one line, exit 2."""
+    it writes no file. Rows that share no env, one row twice, --weights-also beside it, and
+    --thresholds without --compare or not numbers: one line, exit 2."""
     import statistics
     import plot
     steps = {0: [100, 200, 300, 400], 1: [100, 300, 400]}  # B's seed 1 on another grid
@@ -3355,6 +3355,9 @@ def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_thresho
     for argv, message in [(["--compare", "td3", "bel"], "no env has both 'td3' and 'bel' among these runs; their rows: "
                                                           "'td3', 'td3-ensemble'"),
                           (["--thresholds", "6"], "--thresholds goes with --compare LABEL OTHER"),
+                          (["--compare", "td3", "td3"], "--compare takes two different rows, got 'td3' twice"),
+                          (["--compare", "td3", "td3-ensemble", "--weights-also", runs[0]],
+                           "--weights-also goes with the plots, not with --compare"),
                           (["--compare", "td3", "td3-ensemble", "--thresholds", "6,x"],
                            "--thresholds takes returns separated by commas, such as 3000,5000, got '6,x'")]:
         code, err = exit_lines(plot.main, runs + argv + ["--out", str(out)], capsys)
