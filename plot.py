@@ -244,34 +244,33 @@ def compare(groups, a, b, thresholds=()):
     many evaluations that both have a's seed mean is above b's (strictly), and the same seed for seed;
     Welch's t of the finals (sample variances, where each has two seeds or more); and, per seed, the
     first evaluation at or above each threshold. Lines of text."""
-    def above(x, y):  # at the steps both evaluated
-        steps = np.intersect1d(x[0], y[0])
-        return f"{int((x[1][np.isin(x[0], steps)] > y[1][np.isin(y[0], steps)]).sum())} of {len(steps)}"
+    def above(steps_a, returns_a, steps_b, returns_b):  # at the steps both evaluated
+        both = np.intersect1d(steps_a, steps_b)
+        return f"{int((returns_a[np.isin(steps_a, both)] > returns_b[np.isin(steps_b, both)]).sum())} of {len(both)}"
 
-    def first(run, th):
-        k = next((k for k, v in zip(run["steps"].tolist(), run["returns"]) if v >= th), None)
-        return "never" if k is None else f"{k // 1000}k" if k % 1000 == 0 else str(k)
+    def firsts(run):
+        at = [next((k for k, v in zip(run["steps"].tolist(), run["returns"]) if v >= th), None) for th in thresholds]
+        return " / ".join("never" if k is None else f"{k // 1000}k" if k % 1000 == 0 else str(k) for k in at)
 
     lines = []
     for env in sorted({e for e, _ in groups}):
         if (env, a) not in groups or (env, b) not in groups:
             continue
         ra, rb = groups[(env, a)], groups[(env, b)]
-        line = f"{env}: {a} above {b} at {above(curve(ra), curve(rb))} evaluations (seed means)"
+        line = f"{env}: {a} above {b} at {above(*curve(ra)[:2], *curve(rb)[:2])} evaluations (seed means)"
         seeds = sorted({r["seed"] for r in ra} & {r["seed"] for r in rb})
         pairs = [tuple(next(r for r in runs if r["seed"] == s) for runs in (ra, rb)) for s in seeds]
         if len(seeds) > 1:
-            line += (f"; seed for seed ({format_seeds(seeds)}): "
-                     + " / ".join(above((x["steps"], x["returns"]), (y["steps"], y["returns"])) for x, y in pairs))
+            line += f"; seed for seed ({format_seeds(seeds)}): " + " / ".join(
+                above(x["steps"], x["returns"], y["steps"], y["returns"]) for x, y in pairs)
         lines.append(line)
         fa, fb = np.array([r["returns"][-1] for r in ra]), np.array([r["returns"][-1] for r in rb])
         line = f"{env}: finals {fa.mean():.1f} ± {fa.std():.1f} against {fb.mean():.1f} ± {fb.std():.1f}"
-        if len(fa) > 1 and len(fb) > 1:
-            line += f", Welch's t {(fa.mean() - fb.mean()) / math.sqrt(fa.var(ddof=1) / len(fa) + fb.var(ddof=1) / len(fb)):.2f}"
-        lines.append(line)
-        for s, (x, y) in zip(seeds, pairs) if thresholds else ():
-            lines.append(f"{env}, seed {s}: first at or above {' / '.join(f'{th:g}' for th in thresholds)}: "
-                         f"{a} {' / '.join(first(x, th) for th in thresholds)}, {b} {' / '.join(first(y, th) for th in thresholds)}")
+        se = math.sqrt(fa.var(ddof=1) / len(fa) + fb.var(ddof=1) / len(fb)) if len(fa) > 1 and len(fb) > 1 else 0.0
+        lines.append(line + (f", Welch's t {(fa.mean() - fb.mean()) / se:.2f}" if se > 0 else ""))
+        if thresholds:
+            levels = " / ".join(f"{th:g}" for th in thresholds)
+            lines += [f"{env}, seed {s}: first at or above {levels}: {a} {firsts(x)}, {b} {firsts(y)}" for s, (x, y) in zip(seeds, pairs)]
     return lines
 
 
