@@ -3327,7 +3327,7 @@ def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_thresho
     import plot
     steps = {0: [100, 200, 300, 400], 1: [100, 300, 400]}  # B's seed 1 on another grid
     a = {0: dict(zip(steps[0], [1.0, 5.0, 7.0, 9.0])), 1: dict(zip(steps[0], [3.0, 2.0, 6.0, 12.0]))}
-    b = {0: dict(zip(steps[0], [2.0, 3.0, 6.0, 8.0])), 1: dict(zip(steps[1], [2.0, 6.5, 13.0]))}
+    b = {0: dict(zip(steps[0], [2.0, 3.0, 6.0, 8.0])), 1: dict(zip(steps[1], [2.0, 6.5, 11.0]))}
     for seed in (0, 1):
         fake_run(tmp_path, seed, list(a[seed]), list(a[seed].values()), algo="td3", lr=1e-3)
         fake_run(tmp_path, seed, list(b[seed]), list(b[seed].values()), algo="td3-ensemble", lr=1e-3, n_offspring=5)
@@ -3351,7 +3351,11 @@ def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_thresho
 
     assert lines[2:] == [f"Pendulum-v1, seed {s}: first at or above 6 / 6.5 / 10: td3 {first(a[s])}, td3-ensemble {first(b[s])}"
                          for s in (0, 1)]
-    assert (above, per_seed, first(b[0]), first(b[1])) == (1, [3, 1], "300 / 400 / never", "300 / 300 / 400")  # ties in
+    assert (above, per_seed, first(b[0]), first(b[1])) == (2, [3, 2], "300 / 400 / never", "300 / 300 / 400")  # ties in
+    (tmp_path / "level").mkdir()  # finals that do not vary: no t
+    level = [plot.load_run(fake_run(tmp_path / "level", seed, [100], [5.0], algo=algo, lr=1e-3))
+             for seed in (0, 1) for algo in ("td3", "td3-ensemble")]
+    assert plot.compare(plot.group_runs(level), "td3", "td3-ensemble")[1] == "Pendulum-v1: finals 5.0 ± 0.0 against 5.0 ± 0.0"
     for argv, message in [(["--compare", "td3", "bel"], "no env has both 'td3' and 'bel' among these runs; their rows: "
                                                           "'td3', 'td3-ensemble'"),
                           (["--thresholds", "6"], "--thresholds goes with --compare LABEL OTHER"),
