@@ -1668,6 +1668,28 @@ def git_in(folder, *cmd):
     return subprocess.run(["git", *cmd], cwd=folder, capture_output=True, text=True, timeout=60)
 
 
+def test_stream_seeds_give_every_stream_its_own_seed():
+    """The 2 lambda + 6 streams of a run (each offspring's noise and env; init, minibatches, warm-up env,
+    eval env, main, held-out) never share a seed, for run seeds 0-49 and lambda 1-10, and they are
+    32-bit words."""
+    for seed in range(50):
+        for n in range(1, 11):
+            words = plumbing.stream_seeds(seed, n)
+            assert len(words) == 2 * n + 6 == len(set(words)) and all(0 <= w < 2 ** 32 for w in words)
+
+
+def test_evaluations_come_at_every_multiple_crossed_and_at_the_end(tmp_path):
+    """The evaluation schedule: at the first iteration end (BEL) or step (TD3) at or past each
+    multiple of --eval-every, and at the end of a run whose --total-steps is no multiple of it. BEL's
+    iterations here end every 400 env steps from 400 (warm-up) to 2000; TD3 steps one at a time to 250."""
+    run_dir = tiny_run(tmp_path / "bel", "--eval-every", "500", "--total-steps", "2000")
+    ends, every = list(range(400, 2001, 400)), 500
+    hand = [s for prev, s in zip([0] + ends, ends) if s // every > prev // every or s >= 2000]
+    assert [int(r["steps"]) for r in read_rows(run_dir, "eval.csv")] == hand == [800, 1200, 1600, 2000]
+    td3_dir = td3_baseline.main(TD3_TINY + ["--eval-every", "100", "--total-steps", "250", "--out", str(tmp_path / "td3")])
+    assert [int(r["steps"]) for r in read_rows(td3_dir, "eval.csv")] == [100, 200, 250]
+
+
 def test_config_names_the_commit_that_wrote_it(first_run, tmp_path):
     """config.json's "git" is the checkout's HEAD and whether its tracked files differ from it, as
     git says here; bel.py and td3_baseline.py alike. The CPU model and core count come with it."""
@@ -2173,12 +2195,17 @@ def test_resume_after_kill_equals_the_run_in_one_go(tmp_path, capsys):
         f.write(f"{gen},0,0.1,0.1,0.1,0.1,123.0\n")
     with open(os.path.join(run_dir, "generations.csv"), "a") as f:  # the next one's
         f.write(f"{gen + 1},99999,1,1,1,0\n")
+    counters = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["counters"]
     capsys.readouterr()
     bel.main(["--resume", run_dir])
     assert "resuming at 1200 env steps" in capsys.readouterr().out
     assert "resumed_with" not in load_center(run_dir)[1]  # the same code on the same machine
     for name in ("eval.csv", "population.csv", "generations.csv"):
         assert read_rows(run_dir, name) == read_rows(whole, name)
+    for column in TIMING:  # the clocks go on from the checkpoint's, not from 0
+        times = [float(r[column]) for r in read_rows(run_dir, "eval.csv", drop=())]
+        later = [t for r, t in zip(read_rows(run_dir, "eval.csv"), times) if int(r["steps"]) > 1200]
+        assert times == sorted(times) and later and min(later) >= counters[column] > 0, (column, times, counters)
     a, _ = load_center(whole)
     b, _ = load_center(run_dir)
     assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
