@@ -3640,12 +3640,18 @@ TD3_TINY = ["--env", "HalfCheetah-v4", "--hidden", "8,8", "--batch-size", "8", "
             "--eval-every", "200", "--eval-episodes", "1", "--max-episode-steps", "100", "--threads", "1"]
 
 
-def test_td3_baseline_resume_after_kill_equals_the_run_in_one_go(tmp_path):
+def test_td3_baseline_resume_after_kill_equals_the_run_in_one_go(tmp_path, monkeypatch):
     """td3_baseline.py --resume: killed with kill -9 after a checkpoint, it ends with the eval.csv
-    and center of the run done in one go (its checkpoints come at the episode ends after evaluations)."""
-    killed = kill_at(TD3_TINY + ["--total-steps", "1200", "--run-dir", str(tmp_path / "killed")], "steps 800/",
-                     "td3_baseline.py")
-    whole = td3_baseline.main(TD3_TINY + ["--total-steps", "1200", "--out", str(tmp_path / "whole")])
+    and center of the run done in one go. Evaluations every 150 env steps fall inside the 100-step
+    episodes; the checkpoints come at the episode ends after them, and only there (the first end
+    at or after each evaluation, written here)."""
+    settings = ["--total-steps", "1200", "--eval-every", "150"]
+    killed = kill_at(TD3_TINY + settings + ["--run-dir", str(tmp_path / "killed")], "steps 750/", "td3_baseline.py")
+    saved, real_save = [], td3_baseline.save
+    monkeypatch.setattr(td3_baseline, "save", lambda run, *a: saved.append(run.env_steps) or real_save(run, *a))
+    whole = td3_baseline.main(TD3_TINY + settings + ["--out", str(tmp_path / "whole")])
+    evals = [int(r["steps"]) for r in read_rows(whole, "eval.csv")]
+    assert evals == list(range(150, 1201, 150)) and saved == sorted({-(-e // 100) * 100 for e in evals})
     killed.join()
     run_dir = str(tmp_path / "killed")
     assert int(read_rows(run_dir, "eval.csv")[-1]["steps"]) < 1200
