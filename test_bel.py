@@ -2602,9 +2602,9 @@ def member_actors(learner):
 class LoopTrace:
     """Spies on what bel.train hands from one component to the next, recording each value as it
     passes: the noisy roll-outs (actor, return, transitions), the actor loss and step count given
-    to TD3.train and every member's actor before and after it, the center BRP perturbs and the children it returns, the actors set on the
-    learner, the BTT targets drawn and the actors evaluated, and BRP's states, Sens, step and when
-    it ran. Each spy calls the real function."""
+    to TD3.train and every member's actor before and after it, the center BRP perturbs and the
+    children it returns, the actors set on the learner, the BTT targets drawn and the actors
+    evaluated, and BRP's states, Sens, step and when it ran. Each spy calls the real function."""
 
     def __init__(self, monkeypatch):
         self.rollouts, self.trains, self.brp_centers, self.btt_targets, self.evaluated = [], [], [], [], []
@@ -3092,8 +3092,8 @@ def test_plot_groups_runs_and_tables_final_and_best(first_run, seed1_run, tmp_pa
 def test_plot_until_reads_a_run_as_it_stood_then(first_run, tmp_path, capsys):
     """plot.py --until N: the table's final, best and wall time are those of the evaluations whose
     grid step (a multiple of --eval-every) is at most N, taken here by hand from eval.csv; the
-    generations and offspring are those logged by that evaluation's env step, a run that ends before N is read at its end with a line that says
-    so, and a bad N gets one line and exit 2."""
+    generations and offspring are those logged by that evaluation's env step, a run that ends before
+    N is read at its end with a line that says so, and a bad N gets one line and exit 2."""
     import plot
     rows = read_eval(first_run)
     every = json.load(open(os.path.join(first_run, "config.json")))["eval_every"]
