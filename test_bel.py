@@ -1755,6 +1755,34 @@ def test_progress_lines_while_an_iteration_trains(tmp_path, capsys, monkeypatch)
     assert all(re.search(r"steps 400/800 \| \d+ updates/s \| ETA \d+m\d\ds$", line) for line in lines)
 
 
+def test_eta_is_the_steps_left_at_the_recent_pace(monkeypatch, capsys):
+    """The line after an iteration: its ETA is the steps left over the pace of the last five lines
+    (RecentRate's keep), not over the pace since the start. The progress line within an iteration:
+    the steps left after the updates done, at this iteration's pace (one update per env step), with
+    the rate summed over the members. A fake clock, every figure by hand."""
+    now = [0.0]
+    monkeypatch.setattr(plumbing, "time", argparse.Namespace(monotonic=lambda: now[0]))
+    run = argparse.Namespace(args=argparse.Namespace(total_steps=100_000), env_steps=0, generation=3,
+                             rate=plumbing.RecentRate(0), last_line=0.0)
+    for k, seconds in enumerate([10, 10, 10, 2, 2, 2, 2, 4], 1):  # 1000 steps an iteration
+        now[0] += seconds
+        run.env_steps = 1000 * k
+        plumbing.Run.line(run)
+    # the last five: 3000 -> 8000 steps in 30 -> 42 s, 416.7 steps/s, 92,000 left (190.5 since the start: 8m03s)
+    assert capsys.readouterr().out.splitlines()[-1] == "steps 8000/100000 (  8.0%) | 416.7 steps/s | ETA 3m40s"
+    monkeypatch.setattr(plumbing, "PROGRESS_SECONDS", 30.0)
+    report = plumbing.Run.progress(run, 5000, 5)  # the iteration starts at 42 s, a line was printed then
+    now[0] += 20.0
+    report(1000)
+    assert capsys.readouterr().out == ""  # 20 s since the last line
+    now[0] += 20.0
+    report(2000)  # 2000 updates in 40 s: 50 a member, 250 in all; (100,000 - 8000 - 2000) / 50 s left
+    assert capsys.readouterr().out == ("  gen 3: 2000/5000 updates of this iteration | steps 8000/100000 | "
+                                       "250 updates/s | ETA 30m00s\n")
+    assert [plumbing.format_time(s) for s in (59.9, 60, 3599, 3600, 2 * 3600 + 61)] == \
+        ["0m59s", "1m00s", "59m59s", "1h00m", "2h01m"]
+
+
 def test_exploration_noise_is_in_action_units():
     """BEL's exploration noise: action + N(0, 0.1^2) in action units (the authors'), clipped to the
     bounds, on Pendulum (bounds +-2); not 0.1 times the half range."""
@@ -2142,6 +2170,27 @@ def test_ctrl_c_stops_at_the_next_iteration_with_a_checkpoint(tmp_path):
     ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
     stopped_at = int(re.search(r"stopped at (\d+) env steps", out).group(1))
     assert ckpt["counters"]["env_steps"] == stopped_at >= 800  # the checkpoint is at the stop
+
+
+def test_a_resumed_run_reports_the_evaluation_before_its_checkpoint(tmp_path, capsys, monkeypatch):
+    """A stop between evaluations (evaluations every 1200 env steps, iterations of 400): the checkpoint
+    at 1600 carries the evaluation at 1200, and the resumed run's line at 2000, before its next
+    evaluation, reports that one's mean, not "none yet"."""
+    real_roll_out = bel.Population.roll_out
+
+    def roll_out(pop, *a):
+        pop.run.stopping = pop.run.env_steps == 1200  # as a Ctrl-C during the iteration after that evaluation
+        return real_roll_out(pop, *a)
+
+    monkeypatch.setattr(bel.Population, "roll_out", roll_out)
+    run_dir = tiny_run(tmp_path, "--eval-every", "1200", "--total-steps", "2400")
+    assert torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["counters"]["env_steps"] == 1600
+    at_1200, = read_eval(run_dir)
+    assert int(at_1200["steps"]) == 1200
+    capsys.readouterr()
+    bel.main(["--resume", run_dir])
+    lines = [x for x in capsys.readouterr().out.splitlines() if x.startswith("steps 2000/")]
+    assert len(lines) == 1 and f"| eval {float(at_1200['return_mean']):.1f} |" in lines[0], lines
 
 
 # ------------------------------------------------------------------------------------------------
@@ -2992,6 +3041,34 @@ def test_bel_loop_on_bounds_not_one_by_hand(tmp_path, monkeypatch):
     buffer = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)["buffer"]
     assert buffer["size"] == len(flags) == 340
     assert buffer["data"][:340, -1].tolist() == [float(term) for term, _ in flags]
+
+
+def test_td3_baseline_draws_each_stream_from_its_own_seed_word(tmp_path):
+    """td3_baseline.py --seed 3 on Pendulum (bounds +-2), random start steps only: the networks are
+    those that torch's global seed set to word 0 of SeedSequence(3) builds, the random actions are
+    uniform draws of a generator seeded with word 1, and the training env is reset with word 2 (and
+    then without a seed), transition by transition over two episodes. (Word 3, the evaluation env's,
+    is checked above with the evaluations.)"""
+    words = [int(w) for w in np.random.SeedSequence(3).generate_state(4)]
+    run_dir = td3_baseline.main(["--env", "Pendulum-v1", "--seed", "3", "--max-episode-steps", "30",
+                                 "--total-steps", "60", "--start-steps", "60", "--eval-every", "60",
+                                 "--eval-episodes", "1", "--hidden", "8,8", "--threads", "1", "--out", str(tmp_path)])
+    state = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=False)
+    torch.manual_seed(words[0])
+    fresh = td3.TD3(3, 1, [-2.0], [2.0], (8, 8))
+    for net in ("actor", "critic"):
+        built, run = getattr(fresh, net).state_dict(), state["learner"][net]
+        assert built.keys() == run.keys() and all(torch.equal(built[k], run[k]) for k in built), net
+    gen, env, rows = torch.Generator().manual_seed(words[1]), gym.make("Pendulum-v1", max_episode_steps=30), []
+    for episode in range(2):
+        obs, done = env.reset(seed=words[2] if episode == 0 else None)[0], False
+        while not done:
+            action = -2.0 + 4.0 * torch.rand(1, generator=gen)
+            next_obs, reward, terminated, truncated, _ = env.step(action.numpy())
+            rows.append(np.concatenate([obs, action.numpy(), [reward], next_obs, [float(terminated)]]))
+            obs, done = next_obs, terminated or truncated
+    assert state["buffer"]["size"] == 60
+    assert torch.equal(state["buffer"]["data"], torch.tensor(np.array(rows), dtype=torch.float32))
 
 
 def test_td3_baseline_incomplete_checkpoint_is_one_line_and_exit_2(td3_run, tmp_path, capsys):
