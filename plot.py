@@ -212,10 +212,15 @@ def group_runs(runs):
     return dict(sorted(groups.items()))
 
 
+def returns_at(runs, steps):
+    """Each run's return at each of these steps: seeds x steps."""
+    return np.array([[r["returns"][r["steps"] == s][-1] for s in steps] for r in runs])
+
+
 def curve(runs):
     """Steps evaluated in every seed, with the mean and std of the return over seeds."""
     common = sorted(set.intersection(*(set(r["steps"].tolist()) for r in runs)))
-    values = np.array([[r["returns"][r["steps"] == s][-1] for s in common] for r in runs])
+    values = returns_at(runs, common)
     return np.array(common), values.mean(0), values.std(0)
 
 
@@ -242,11 +247,16 @@ def table(groups):
 def compare(groups, a, b, thresholds=()):
     """Label a against label b on each env where both ran, as the README's claims read them: at how
     many evaluations that both have a's seed mean is above b's (strictly), and the same seed for seed;
-    Welch's t of the finals (sample variances, where each has two seeds or more); and, per seed, the
-    first evaluation at or above each threshold. Lines of text."""
+    Welch's t of the finals (sample variances, where each has two seeds or more); at those evaluations,
+    how often a's seed mean is above every seed of b or below every one, and every seed of a above
+    every seed of b or below, and the means over them; and, per seed, the first evaluation at or
+    above each threshold. Lines of text."""
     def above(steps_a, returns_a, steps_b, returns_b):  # at the steps both evaluated
         both = np.intersect1d(steps_a, steps_b)
         return f"{int((returns_a[np.isin(steps_a, both)] > returns_b[np.isin(steps_b, both)]).sum())} of {len(both)}"
+
+    def count(beats):
+        return int(beats.sum())
 
     def firsts(run):
         at = [next((k for k, v in zip(run["steps"].tolist(), run["returns"]) if v >= th), None) for th in thresholds]
@@ -268,6 +278,13 @@ def compare(groups, a, b, thresholds=()):
         line = f"{env}: finals {fa.mean():.1f} ± {fa.std():.1f} against {fb.mean():.1f} ± {fb.std():.1f}"
         se = math.sqrt(fa.var(ddof=1) / len(fa) + fb.var(ddof=1) / len(fb)) if len(fa) > 1 and len(fb) > 1 else 0.0
         lines.append(line + (f", Welch's t {(fa.mean() - fb.mean()) / se:.2f}" if se > 0 else ""))
+        both = np.intersect1d(curve(ra)[0], curve(rb)[0])
+        va, vb = returns_at(ra, both), returns_at(rb, both)
+        mean = va.mean(0)
+        lines.append(f"{env}: at those {len(both)}, {a}'s seed mean above every {b} seed at {count(mean > vb.max(0))}, "
+                     f"below every one at {count(mean < vb.min(0))}; every {a} seed above every {b} seed at "
+                     f"{count(va.min(0) > vb.max(0))}, below at {count(va.max(0) < vb.min(0))}; mean over them "
+                     f"{mean.mean():.1f} against {vb.mean():.1f}")
         if thresholds:
             levels = " / ".join(f"{th:g}" for th in thresholds)
             lines += [f"{env}, seed {s}: first at or above {levels}: {a} {firsts(x)}, {b} {firsts(y)}" for s, (x, y) in zip(seeds, pairs)]
@@ -363,8 +380,8 @@ def main(argv=None):
                         "step): runs of different lengths compared at one budget")
     p.add_argument("--compare", nargs=2, metavar=("LABEL", "OTHER"),
                    help="print how the row LABEL (e.g. 'bel') compares with OTHER (e.g. 'td3-ensemble') on each env "
-                        "instead of the table: evaluations with the higher seed mean, Welch's t of the finals; "
-                        "writes no file")
+                        "instead of the table: evaluations with the higher seed mean, Welch's t of the finals, "
+                        "evaluations above or below every seed, the means over them; writes no file")
     p.add_argument("--thresholds", default=None, metavar="R1,R2,...",
                    help="with --compare: the first evaluation of each seed at or above each of these returns")
 

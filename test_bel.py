@@ -3425,8 +3425,10 @@ def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_thresho
     """plot.py --compare A B, against counts and formulas written here: the evaluations (at the steps
     both rows have) where A's seed mean is strictly above B's, the same per seed, Welch's t of the
     finals (statistics.variance, ddof 1), and each seed's first evaluation at or above a threshold;
-    it writes no file. Rows that share no env, one row twice, --weights-also beside it, and
-    --thresholds without --compare or not numbers: one line, exit 2."""
+    it writes no file. At the shared evaluations: how often A's seed mean is above every seed of B or
+    below every one, and every seed of A above every seed of B or below (all strict), and the means
+    over them. Rows that share no env, one row twice, --weights-also beside it, and --thresholds
+    without --compare or not numbers: one line, exit 2."""
     import statistics
     import plot
     steps = {0: [100, 200, 300, 400], 1: [100, 300, 400]}  # B's seed 1 on another grid
@@ -3450,12 +3452,33 @@ def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_thresho
     assert lines[1] == (f"Pendulum-v1: finals {statistics.mean(fa):.1f} ± {statistics.pstdev(fa):.1f} against "
                         f"{statistics.mean(fb):.1f} ± {statistics.pstdev(fb):.1f}, Welch's t {t:.2f}")
 
+    shared = sorted(common)
+    mean_a = [statistics.mean(a[s][k] for s in a) for k in shared]
+    assert lines[2] == (f"Pendulum-v1: at those 3, td3's seed mean above every td3-ensemble seed at 0, below every one at "
+                        f"0; every td3 seed above every td3-ensemble seed at 0, below at 0; mean over them "
+                        f"{statistics.mean(mean_a):.1f} against {statistics.mean(b[s][k] for s in b for k in shared):.1f}")
+
     def first(returns):
         return " / ".join(next((str(s) for s, v in returns.items() if v >= th), "never") for th in thresholds)
 
-    assert lines[2:] == [f"Pendulum-v1, seed {s}: first at or above 6 / 6.5 / 10: td3 {first(a[s])}, td3-ensemble {first(b[s])}"
+    assert lines[3:] == [f"Pendulum-v1, seed {s}: first at or above 6 / 6.5 / 10: td3 {first(a[s])}, td3-ensemble {first(b[s])}"
                          for s in (0, 1)]
     assert (above, per_seed, first(b[0]), first(b[1])) == (2, [3, 2], "300 / 400 / never", "300 / 300 / 400")  # ties in
+    (tmp_path / "spread").mkdir()  # three seeds against two, ties at the fourth evaluation
+    a = [[5, 1, 1, 4, 0, 7, 9], [6, 6, 2, 4, 1, 8, 10], [7, 8, 3, 4, 11, 9, 11]]
+    b = [[1, 2, 4, 4, 5, 1, 2], [2, 3, 5, 6, 6, 1, 3]]
+    steps = [100 * (k + 1) for k in range(7)]
+    spread = [plot.load_run(fake_run(tmp_path / "spread", seed, steps, returns, algo=algo, lr=1e-3))
+              for algo, seeds in (("td3", a), ("td3-ensemble", b)) for seed, returns in enumerate(seeds)]
+    columns = [([x[k] for x in a], [y[k] for y in b]) for k in range(7)]
+    tally = [sum(statistics.mean(x) > max(y) for x, y in columns), sum(statistics.mean(x) < min(y) for x, y in columns),
+             sum(min(x) > max(y) for x, y in columns), sum(max(x) < min(y) for x, y in columns)]
+    assert tally == [4, 2, 3, 1]  # four different counts: none can stand for another
+    means = statistics.mean(statistics.mean(x) for x, _ in columns), statistics.mean(v for _, y in columns for v in y)
+    assert plot.compare(plot.group_runs(spread), "td3", "td3-ensemble")[2] == (
+        f"Pendulum-v1: at those 7, td3's seed mean above every td3-ensemble seed at {tally[0]}, below every one at "
+        f"{tally[1]}; every td3 seed above every td3-ensemble seed at {tally[2]}, below at {tally[3]}; mean over them "
+        f"{means[0]:.1f} against {means[1]:.1f}")
     (tmp_path / "level").mkdir()  # finals that do not vary: no t
     level = [plot.load_run(fake_run(tmp_path / "level", seed, [100], [5.0], algo=algo, lr=1e-3))
              for seed in (0, 1) for algo in ("td3", "td3-ensemble")]
@@ -3634,7 +3657,7 @@ def test_readme_comparisons_are_what_plot_compare_prints():
     above = re.search(r"above td3-ensemble at (\d+ of \d+) evaluations", b[0]).group(1)
     assert f"BEL's mean above at {above} evaluations" in readme
     firsts = [[[int(x[:-1]) for x in part.rsplit(" ", 5)[1:] if x != "/"] for part in line.split(": ", 2)[2].split(", ")]
-              for line in b[2:]]
+              for line in b[3:]]
     ahead = collections.Counter("bel" if x < y else "td3-ensemble" if y < x else "level"
                                 for bel, ens in firsts for x, y in zip(bel, ens))
     assert f"BEL in {ahead['bel']} of 9 pairs, TD3-Ensemble in {ahead['td3-ensemble']}, level in {ahead['level']}" in readme
