@@ -5,9 +5,10 @@ weight against env steps (what BRP's step does to it).
     python plot.py runs/* [--out results] [--until ENV_STEPS] [--weights-also OLDER_RUNS...]
     python plot.py runs/* --compare bel td3-ensemble [--thresholds 3000,5000] [--until ENV_STEPS]
 
-Runs are grouped by env and algorithm (config.json), and the seeds of a group must share their
-settings (hidden sizes, lambda, lr, ...); curves are mean +- std over seeds. The
-markdown table needs nothing beyond numpy; the PNGs need matplotlib (pip install matplotlib).
+Runs are grouped by env and algorithm (config.json), a group per network size where one algorithm
+ran at several, and the seeds of a group must share their settings (lambda, lr, ...); curves are
+mean +- std over seeds. The markdown table needs nothing beyond numpy; the PNGs need matplotlib
+(pip install matplotlib).
 """
 import argparse
 import csv
@@ -191,11 +192,24 @@ SETTINGS = ("hidden", "batch_size", "lr", "n_offspring", "eval_every", "eval_epi
             "btt_max_delta", "alpha", "sigma", "gamma", "tau", "expl_noise", "policy_noise", "noise_clip")
 
 
+def with_size(algo, hidden):
+    """The label with the network's layer sizes among its tags: 'bel (64-64)', 'bel (literal eq. 6, 256-256)'."""
+    size = "-".join(map(str, hidden))
+    return f"{algo[:-1]}, {size})" if algo.endswith(")") else f"{algo} ({size})"
+
+
 def group_runs(runs):
-    """Runs by env and label (seeds of one experiment); runs of one label whose settings differ are
-    refused rather than averaged. --total-steps may differ: --until reads runs at one budget."""
+    """Runs by env and label (seeds of one experiment); where one label on one env ran at several
+    network sizes, a row per size, the size in its label (network size is what such runs compare).
+    Runs of one row whose other settings differ are refused rather than averaged. --total-steps may
+    differ: --until reads runs at one budget."""
+    sizes = defaultdict(set)
+    for run in runs:
+        sizes[(run["env"], run["algo"])].add(json.dumps(run["config"].get("hidden")))
     groups = defaultdict(list)
     for run in runs:
+        if len(sizes[(run["env"], run["algo"])]) > 1:
+            run = {**run, "algo": with_size(run["algo"], run["config"]["hidden"])}
         groups[(run["env"], run["algo"])].append(run)
     for (env, algo), group in groups.items():
         for key in SETTINGS:
@@ -428,6 +442,7 @@ def main(argv=None):
             print(f"plot.py: {run['path']} ends at {run['steps'][-1]} env steps, before --until {args.until}: read at "
                   "its last evaluation", file=sys.stderr)
     groups = group_runs(runs)
+    runs = [run for group in groups.values() for run in group]  # under their rows' labels
     if args.compare:
         lines = compare(groups, *args.compare, thresholds)
         if not lines:

@@ -3320,12 +3320,23 @@ def test_plot_of_bad_options_is_one_line_and_exit_2(first_run, tmp_path, capsys)
         assert code == 2 and len(err) == 1 and err[0].startswith(f"plot.py: error: {message}"), err
 
 
-def test_plot_refuses_to_average_runs_of_other_settings(checkpointed_runs, tmp_path, capsys):
-    """Two bel runs on one env, 16-16 and 8-8: not one row of two seeds but one line naming the setting."""
+def test_plot_gives_a_row_per_network_size(checkpointed_runs, tmp_path, capsys):
+    """Two bel runs of seed 0 on one env, 16-16 and 8-8: not one row of two seeds 0 but a row per size,
+    the size among the label's tags (after bf16 where it is there), each with its own run's final;
+    --compare takes those labels. Runs of one size that differ in another setting are still refused."""
     import plot
-    code, err = exit_lines(plot.main, [*checkpointed_runs, "--out", str(tmp_path / "out")], capsys)
-    assert code == "plot.py: error: the bel runs on HalfCheetah-v4 differ in hidden ([16, 16], [8, 8]); give plot.py one setting at a time"
-    assert not os.path.exists(tmp_path / "out")
+    plot.main([*checkpointed_runs, "--out", str(tmp_path / "out")])
+    rows = [line.split(" | ") for line in (tmp_path / "out" / "results.md").read_text().splitlines()[2:]]
+    finals = [f"{float(read_eval(d)[-1]['return_mean']):.1f}" for d in checkpointed_runs]
+    assert [(r[1], r[2], r[6]) for r in rows] == [("bel (16-16)", "0", finals[0]), ("bel (8-8)", "0", finals[1])]
+    capsys.readouterr()
+    plot.main([*checkpointed_runs, "--compare", "bel (8-8)", "bel (16-16)"])
+    assert capsys.readouterr().out.startswith("HalfCheetah-v4: bel (8-8) above bel (16-16) at ")
+    runs = [plot.load_run(fake_run(tmp_path, seed, [100], [1.0], hidden=hidden, matmul="bf16", lr=lr))
+            for seed, hidden, lr in ((0, [8, 8], 3e-4), (1, [8, 8], 1e-3), (0, [16, 16], 3e-4))]
+    with pytest.raises(SystemExit, match=r"the td3 \(bf16, 8-8\) runs on Pendulum-v1 differ in lr \(0\.0003, 0\.001\)"):
+        plot.group_runs(runs)
+    assert list(plot.group_runs(runs[::2])) == [("Pendulum-v1", "td3 (bf16, 16-16)"), ("Pendulum-v1", "td3 (bf16, 8-8)")]
 
 
 def test_plot_counts_a_seed_once(first_run, tmp_path, capsys):
