@@ -114,6 +114,8 @@ def config_problem(cfg):
               "eval_every": (lambda x: count(x, 1), "a whole number >= 1")}
     optional = {"algo": (text, "a string"), "total_steps": (lambda x: count(x, 1), "a whole number >= 1"),
                 "matmul": (text, "a string"), "git": (commit, "a commit and whether it was dirty"),
+                "hidden": (lambda x: isinstance(x, list) and len(x) > 0 and all(count(v, 1) for v in x),
+                           "a list of layer sizes"),
                 "resumed_with": (lambda x: isinstance(x, list) and all(commit(c, known=False) for c in x),
                                  "a list of commits")}
     if cfg.get("algo", "bel") == "bel":
@@ -186,8 +188,9 @@ def center_max_w(path):
         raise SystemExit(f"plot.py: error: {center} cannot be read ({type(e).__name__}); copy it again from its run")
 
 
-# The settings that make an experiment, beyond those its label names: the seeds of one table row must share them.
-SETTINGS = ("hidden", "batch_size", "lr", "n_offspring", "eval_every", "eval_episodes", "max_episode_steps",
+# The settings that make an experiment, beyond those its label names (and the network size, which
+# group_runs adds to it where it varies): the seeds of one table row must share them.
+SETTINGS = ("batch_size", "lr", "n_offspring", "eval_every", "eval_episodes", "max_episode_steps",
             "warmup_steps", "start_steps", "policy_delay", "buffer_size", "brp_states", "brp_max_delta",
             "btt_max_delta", "alpha", "sigma", "gamma", "tau", "expl_noise", "policy_noise", "noise_clip")
 
@@ -209,6 +212,9 @@ def group_runs(runs):
     groups = defaultdict(list)
     for run in runs:
         if len(sizes[(run["env"], run["algo"])]) > 1:
+            if "hidden" not in run["config"]:
+                raise SystemExit(f"plot.py: error: {run['path']}/config.json has no hidden, and other {run['algo']} runs "
+                                 f"on {run['env']} ran at other sizes; give plot.py the runs of one size")
             run = {**run, "algo": with_size(run["algo"], run["config"]["hidden"])}
         groups[(run["env"], run["algo"])].append(run)
     for (env, algo), group in groups.items():
@@ -261,16 +267,13 @@ def table(groups):
 def compare(groups, a, b, thresholds=()):
     """Label a against label b on each env where both ran, as the README's claims read them: at how
     many evaluations that both have a's seed mean is above b's (strictly), and the same seed for seed;
-    Welch's t of the finals (sample variances, where each has two seeds or more); at those evaluations,
-    how often a's seed mean is above every seed of b or below every one, and every seed of a above
+    Welch's t of the finals (sample variances, where each has two seeds or more); at the shared
+    evaluations, how often a's seed mean is above every seed of b or below every one, and every seed of a above
     every seed of b or below, and the means over them; and, per seed, the first evaluation at or
     above each threshold. Lines of text."""
     def above(steps_a, returns_a, steps_b, returns_b):  # at the steps both evaluated
         both = np.intersect1d(steps_a, steps_b)
         return f"{int((returns_a[np.isin(steps_a, both)] > returns_b[np.isin(steps_b, both)]).sum())} of {len(both)}"
-
-    def count(beats):
-        return int(beats.sum())
 
     def firsts(run):
         at = [next((k for k, v in zip(run["steps"].tolist(), run["returns"]) if v >= th), None) for th in thresholds]
@@ -281,7 +284,8 @@ def compare(groups, a, b, thresholds=()):
         if (env, a) not in groups or (env, b) not in groups:
             continue
         ra, rb = groups[(env, a)], groups[(env, b)]
-        line = f"{env}: {a} above {b} at {above(*curve(ra)[:2], *curve(rb)[:2])} evaluations (seed means)"
+        (steps_a, mean_a, _), (steps_b, mean_b, _) = curve(ra), curve(rb)
+        line = f"{env}: {a} above {b} at {above(steps_a, mean_a, steps_b, mean_b)} evaluations (seed means)"
         seeds = sorted({r["seed"] for r in ra} & {r["seed"] for r in rb})
         pairs = [tuple(next(r for r in runs if r["seed"] == s) for runs in (ra, rb)) for s in seeds]
         if len(seeds) > 1:
@@ -292,13 +296,14 @@ def compare(groups, a, b, thresholds=()):
         line = f"{env}: finals {fa.mean():.1f} ± {fa.std():.1f} against {fb.mean():.1f} ± {fb.std():.1f}"
         se = math.sqrt(fa.var(ddof=1) / len(fa) + fb.var(ddof=1) / len(fb)) if len(fa) > 1 and len(fb) > 1 else 0.0
         lines.append(line + (f", Welch's t {(fa.mean() - fb.mean()) / se:.2f}" if se > 0 else ""))
-        both = np.intersect1d(curve(ra)[0], curve(rb)[0])
-        va, vb = returns_at(ra, both), returns_at(rb, both)
-        mean = va.mean(0)
-        lines.append(f"{env}: at those {len(both)}, {a}'s seed mean above every {b} seed at {count(mean > vb.max(0))}, "
-                     f"below every one at {count(mean < vb.min(0))}; every {a} seed above every {b} seed at "
-                     f"{count(va.min(0) > vb.max(0))}, below at {count(va.max(0) < vb.min(0))}; mean over them "
-                     f"{mean.mean():.1f} against {vb.mean():.1f}")
+        both = np.intersect1d(steps_a, steps_b)
+        if len(both):
+            va, vb = returns_at(ra, both), returns_at(rb, both)
+            mean, count = va.mean(0), np.count_nonzero
+            lines.append(f"{env}: at the {len(both)} shared evaluations, {a}'s seed mean above every {b} seed at "
+                         f"{count(mean > vb.max(0))}, below every one at {count(mean < vb.min(0))}; every {a} seed "
+                         f"above every {b} seed at {count(va.min(0) > vb.max(0))}, below at "
+                         f"{count(va.max(0) < vb.min(0))}; mean over them {mean.mean():.1f} against {vb.mean():.1f}")
         if thresholds:
             levels = " / ".join(f"{th:g}" for th in thresholds)
             lines += [f"{env}, seed {s}: first at or above {levels}: {a} {firsts(x)}, {b} {firsts(y)}" for s, (x, y) in zip(seeds, pairs)]

@@ -1779,6 +1779,9 @@ def test_eta_is_the_steps_left_at_the_recent_pace(monkeypatch, capsys):
     report(2000)  # 2000 updates in 40 s: 50 a member, 250 in all; (100,000 - 8000 - 2000) / 50 s left
     assert capsys.readouterr().out == ("  gen 3: 2000/5000 updates of this iteration | steps 8000/100000 | "
                                        "250 updates/s | ETA 30m00s\n")
+    now[0] += 1.0
+    report(2100)
+    assert capsys.readouterr().out == ""  # 1 s since that line, 41 s since the iteration began
     assert [plumbing.format_time(s) for s in (59.9, 60, 3599, 3600, 2 * 3600 + 61)] == \
         ["0m59s", "1m00s", "59m59s", "1h00m", "2h01m"]
 
@@ -3047,8 +3050,8 @@ def test_td3_baseline_draws_each_stream_from_its_own_seed_word(tmp_path):
     """td3_baseline.py --seed 3 on Pendulum (bounds +-2), random start steps only: the networks are
     those that torch's global seed set to word 0 of SeedSequence(3) builds, the random actions are
     uniform draws of a generator seeded with word 1, and the training env is reset with word 2 (and
-    then without a seed), transition by transition over two episodes. (Word 3, the evaluation env's,
-    is checked above with the evaluations.)"""
+    then without a seed), transition by transition over two episodes. (Word 3, the evaluation env's:
+    test_evaluation_is_the_saved_policy_without_noise_on_the_eval_seeds.)"""
     words = [int(w) for w in np.random.SeedSequence(3).generate_state(4)]
     run_dir = td3_baseline.main(["--env", "Pendulum-v1", "--seed", "3", "--max-episode-steps", "30",
                                  "--total-steps", "60", "--start-steps", "60", "--eval-every", "60",
@@ -3274,6 +3277,8 @@ TD3_RESULT = os.path.join(HERE, "results", "halfcheetah-64-100k", "HalfCheetah-v
     ("config.json", config_with(git=None), "config.json has git null, where the run wrote a commit and whether it was dirty"),
     ("config.json", config_with(resumed_with="abc"), 'config.json has resumed_with "abc", where the run wrote a list of'),
     ("config.json", config_with(resumed_with=[{"commit": 5, "dirty": False}]), "config.json has resumed_with"),
+    ("config.json", config_with(hidden=64), "config.json has hidden 64, where the run wrote a list of layer sizes"),
+    ("config.json", config_with(hidden=[64, 0]), "config.json has hidden [64, 0], where"),
 ])
 def test_plot_of_a_damaged_run_folder_is_one_line(first_run, name, damage, message, tmp_path, capsys):
     """A run folder whose files do not read as a run's (noise, a cell that is not a finite number or
@@ -3320,12 +3325,16 @@ def test_plot_of_bad_options_is_one_line_and_exit_2(first_run, tmp_path, capsys)
         assert code == 2 and len(err) == 1 and err[0].startswith(f"plot.py: error: {message}"), err
 
 
-def test_plot_gives_a_row_per_network_size(checkpointed_runs, tmp_path, capsys):
+def test_plot_gives_a_row_per_network_size(checkpointed_runs, tmp_path, capsys, monkeypatch):
     """Two bel runs of seed 0 on one env, 16-16 and 8-8: not one row of two seeds 0 but a row per size,
-    the size among the label's tags (after bf16 where it is there), each with its own run's final;
-    --compare takes those labels. Runs of one size that differ in another setting are still refused."""
+    the size among the label's tags (after bf16 where it is there), each with its own run's final, in
+    the table and the plots; --compare takes those labels. Only where the sizes vary on that env. Runs
+    of one size that differ in another setting are still refused, and a run without hidden among sizes."""
     import plot
+    drawn = []
+    monkeypatch.setattr(plot, "plot_center_weights", lambda plt, runs, path: drawn.append(sorted(r["algo"] for r in runs)))
     plot.main([*checkpointed_runs, "--out", str(tmp_path / "out")])
+    assert drawn == [["bel (16-16)", "bel (8-8)"]]
     rows = [line.split(" | ") for line in (tmp_path / "out" / "results.md").read_text().splitlines()[2:]]
     finals = [f"{float(read_eval(d)[-1]['return_mean']):.1f}" for d in checkpointed_runs]
     assert [(r[1], r[2], r[6]) for r in rows] == [("bel (16-16)", "0", finals[0]), ("bel (8-8)", "0", finals[1])]
@@ -3336,7 +3345,13 @@ def test_plot_gives_a_row_per_network_size(checkpointed_runs, tmp_path, capsys):
             for seed, hidden, lr in ((0, [8, 8], 3e-4), (1, [8, 8], 1e-3), (0, [16, 16], 3e-4))]
     with pytest.raises(SystemExit, match=r"the td3 \(bf16, 8-8\) runs on Pendulum-v1 differ in lr \(0\.0003, 0\.001\)"):
         plot.group_runs(runs)
-    assert list(plot.group_runs(runs[::2])) == [("Pendulum-v1", "td3 (bf16, 16-16)"), ("Pendulum-v1", "td3 (bf16, 8-8)")]
+    elsewhere = plot.load_run(fake_run(tmp_path, 0, [100], [1.0], hidden=[8, 8], matmul="bf16", env="HalfCheetah-v4"))
+    assert list(plot.group_runs(runs[::2] + [elsewhere])) == [
+        ("HalfCheetah-v4", "td3 (bf16)"), ("Pendulum-v1", "td3 (bf16, 16-16)"), ("Pendulum-v1", "td3 (bf16, 8-8)")]
+    unsized = plot.load_run(fake_run(tmp_path, 1, [100], [1.0], matmul="bf16"))
+    with pytest.raises(SystemExit, match=rf"{re.escape(unsized['path'])}/config.json has no hidden, and other td3 \(bf16\) "
+                                         "runs on Pendulum-v1 ran at other sizes; give plot.py the runs of one size"):
+        plot.group_runs(runs[::2] + [unsized])
 
 
 def test_plot_counts_a_seed_once(first_run, tmp_path, capsys):
@@ -3465,7 +3480,7 @@ def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_thresho
 
     shared = sorted(common)
     mean_a = [statistics.mean(a[s][k] for s in a) for k in shared]
-    assert lines[2] == (f"Pendulum-v1: at those 3, td3's seed mean above every td3-ensemble seed at 0, below every one at "
+    assert lines[2] == (f"Pendulum-v1: at the 3 shared evaluations, td3's seed mean above every td3-ensemble seed at 0, below every one at "
                         f"0; every td3 seed above every td3-ensemble seed at 0, below at 0; mean over them "
                         f"{statistics.mean(mean_a):.1f} against {statistics.mean(b[s][k] for s in b for k in shared):.1f}")
 
@@ -3477,9 +3492,9 @@ def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_thresho
     assert (above, per_seed, first(b[0]), first(b[1])) == (2, [3, 2], "300 / 400 / never", "300 / 300 / 400")  # ties in
     (tmp_path / "spread").mkdir()  # three seeds against two, ties at the fourth evaluation
     a = [[5, 1, 1, 4, 0, 7, 9], [6, 6, 2, 4, 1, 8, 10], [7, 8, 3, 4, 11, 9, 11]]
-    b = [[1, 2, 4, 4, 5, 1, 2], [2, 3, 5, 6, 6, 1, 3]]
-    steps = [100 * (k + 1) for k in range(7)]
-    spread = [plot.load_run(fake_run(tmp_path / "spread", seed, steps, returns, algo=algo, lr=1e-3))
+    b = [[1, 2, 4, 4, 5, 1, 2, 100], [2, 3, 5, 4, 6, 1, 3, 100]]  # B evaluated once more, at 800: not shared
+    steps = [100 * (k + 1) for k in range(8)]
+    spread = [plot.load_run(fake_run(tmp_path / "spread", seed, steps[:len(returns)], returns, algo=algo, lr=1e-3))
               for algo, seeds in (("td3", a), ("td3-ensemble", b)) for seed, returns in enumerate(seeds)]
     columns = [([x[k] for x in a], [y[k] for y in b]) for k in range(7)]
     tally = [sum(statistics.mean(x) > max(y) for x, y in columns), sum(statistics.mean(x) < min(y) for x, y in columns),
@@ -3487,7 +3502,7 @@ def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_thresho
     assert tally == [4, 2, 3, 1]  # four different counts: none can stand for another
     means = statistics.mean(statistics.mean(x) for x, _ in columns), statistics.mean(v for _, y in columns for v in y)
     assert plot.compare(plot.group_runs(spread), "td3", "td3-ensemble")[2] == (
-        f"Pendulum-v1: at those 7, td3's seed mean above every td3-ensemble seed at {tally[0]}, below every one at "
+        f"Pendulum-v1: at the 7 shared evaluations, td3's seed mean above every td3-ensemble seed at {tally[0]}, below every one at "
         f"{tally[1]}; every td3 seed above every td3-ensemble seed at {tally[2]}, below at {tally[3]}; mean over them "
         f"{means[0]:.1f} against {means[1]:.1f}")
     (tmp_path / "level").mkdir()  # finals that do not vary: no t
@@ -3655,11 +3670,12 @@ def test_results_readme_weights_table_is_what_its_command_prints():
 def test_readme_comparisons_are_what_plot_compare_prints():
     """The plot.py --compare commands the READMEs give, run as written, print the comparisons their
     claims cite: item b's evaluations above and who reaches each return first, seed for seed; item
-    f's evaluations above (same seed too) and Welch's t."""
+    f's evaluations above (same seed too) and Welch's t; item c's above item b's BEL seed mean and
+    above all three of its seeds (rows of one label at two network sizes)."""
     readme, results = (open(os.path.join(HERE, *p)).read() for p in (["README.md"], ["results", "README.md"]))
 
     def run(text, anchor):
-        command = text[text.index(anchor):].split("`", 2)[1]
+        command = " ".join(text[text.index(anchor):].split("`", 2)[1].split())  # one that wraps a line, joined
         proc = subprocess.run(["bash", "-c", command], cwd=HERE, capture_output=True, text=True, timeout=120)
         assert proc.returncode == 0 and command.startswith("python plot.py "), proc.stderr[-2000:]
         return proc.stdout.splitlines()
@@ -3672,10 +3688,14 @@ def test_readme_comparisons_are_what_plot_compare_prints():
     ahead = collections.Counter("bel" if x < y else "td3-ensemble" if y < x else "level"
                                 for bel, ens in firsts for x, y in zip(bel, ens))
     assert f"BEL in {ahead['bel']} of 9 pairs, TD3-Ensemble in {ahead['td3-ensemble']}, level in {ahead['level']}" in readme
-    f = run(results, "e.g. item f against item b's control: ")
+    f = run(results, "e.g. item f against item b's control:")
     above, *seeds = re.findall(r"(\d+) of 100", f[0])
     assert f"above the mean at {above} of 100 (same seed: {seeds[0]}, {seeds[1]} and {seeds[2]})" in readme
     assert re.search(rf"Welch's t [\d.]+ and {re.escape(f[1].rsplit(' ', 1)[1])}\)", readme)
+    c = run(results, "above all three of them at ")
+    above = re.search(r"above .* at (\d+ of 100) evaluations \(seed means\)", c[0]).group(1)
+    every = re.search(r"seed mean above every .* seed at (\d+),", c[2]).group(1)
+    assert f"64-64 BEL seeds at {above} evaluations and above all three of them at {every} (" in " ".join(results.split())
 
 
 def github_anchors(text):
