@@ -3505,6 +3505,14 @@ def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_thresho
         f"Pendulum-v1: at the 7 shared evaluations, td3's seed mean above every td3-ensemble seed at {tally[0]}, below every one at "
         f"{tally[1]}; every td3 seed above every td3-ensemble seed at {tally[2]}, below at {tally[3]}; mean over them "
         f"{means[0]:.1f} against {means[1]:.1f}")
+    (tmp_path / "apart").mkdir()  # grids that share no evaluation: no line of them, and no numpy warning
+    apart = [plot.load_run(fake_run(tmp_path / "apart", 0, [at], [1.0], algo=algo, lr=1e-3))
+             for at, algo in ((100, "td3"), (200, "td3-ensemble"))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert plot.compare(plot.group_runs(apart), "td3", "td3-ensemble") == [
+            "Pendulum-v1: td3 above td3-ensemble at 0 of 0 evaluations (seed means)",
+            "Pendulum-v1: finals 1.0 ± 0.0 against 1.0 ± 0.0"]
     (tmp_path / "level").mkdir()  # finals that do not vary: no t
     level = [plot.load_run(fake_run(tmp_path / "level", seed, [100], [5.0], algo=algo, lr=1e-3))
              for seed in (0, 1) for algo in ("td3", "td3-ensemble")]
