@@ -3331,10 +3331,16 @@ def test_plot_gives_a_row_per_network_size(checkpointed_runs, tmp_path, capsys, 
     the table and the plots; --compare takes those labels. Only where the sizes vary on that env. Runs
     of one size that differ in another setting are still refused, and a run without hidden among sizes."""
     import plot
-    drawn = []
-    monkeypatch.setattr(plot, "plot_center_weights", lambda plt, runs, path: drawn.append(sorted(r["algo"] for r in runs)))
+    pyplot = argparse.Namespace()  # a stand-in, so that the plots' labels are checked without matplotlib too
+    monkeypatch.setitem(sys.modules, "matplotlib", argparse.Namespace(use=lambda backend: None, pyplot=pyplot))
+    monkeypatch.setitem(sys.modules, "matplotlib.pyplot", pyplot)
+    drawn = {}
+    monkeypatch.setattr(plot, "plot_curves", lambda plt, groups, path: drawn.update(curves=sorted(a for _, a in groups)))
+    for name in ("diversity", "center_weights"):
+        monkeypatch.setattr(plot, f"plot_{name}", lambda plt, runs, path, name=name:
+                            drawn.update({name: sorted(r["algo"] for r in runs)}))
     plot.main([*checkpointed_runs, "--out", str(tmp_path / "out")])
-    assert drawn == [["bel (16-16)", "bel (8-8)"]]
+    assert drawn == dict.fromkeys(("curves", "diversity", "center_weights"), ["bel (16-16)", "bel (8-8)"])
     rows = [line.split(" | ") for line in (tmp_path / "out" / "results.md").read_text().splitlines()[2:]]
     finals = [f"{float(read_eval(d)[-1]['return_mean']):.1f}" for d in checkpointed_runs]
     assert [(r[1], r[2], r[6]) for r in rows] == [("bel (16-16)", "0", finals[0]), ("bel (8-8)", "0", finals[1])]
