@@ -3887,6 +3887,30 @@ def test_sweep_counts_a_run_as_its_own_only_with_its_settings(first_run, tmp_pat
                 sweep.check_settings(job)
         else:
             sweep.check_settings(job)
+    json.dump(cfg, open(run_dir / "config.json", "w"))  # a finished run is no run of a longer grid
+    held = cfg["total_steps"]
+    with pytest.raises(plumbing.UsageError, match=f"holds a run with --total-steps {held}, where this grid gives "
+                                                  f"--total-steps {2 * held}"):
+        sweep.check_settings(sweep.Job("bel", TINY + ["--seed", "0", "--brp-step", "literal", "--total-steps",
+                                                      str(2 * held)], str(run_dir)))
+
+
+def test_sweep_takes_each_env_and_seed_once_and_none_of_the_grids_options(tmp_path, capsys, monkeypatch):
+    """An env, seed or algo named twice is one job (two jobs must never share a run folder); an option the
+    grid sets (its seed, env, folder, TD3-Ensemble's --ensemble), in either spelling, is one line and exit 2;
+    a local job is never cut off by submitit's own time limit (2 minutes by default)."""
+    import sweep
+    grid = ["--envs", "HalfCheetah-v4,HalfCheetah-v4", "--seeds", "0,0,1", "--algos", "bel,bel",
+            "--out", str(tmp_path / "sweep")]
+    assert [os.path.basename(j.run_dir) for j in sweep.jobs(sweep.parse_args(grid))] == [
+        "HalfCheetah-v4__bel__seed0", "HalfCheetah-v4__bel__seed1"]
+    for option in (["--seed=3"], ["--env=Hopper-v4"], ["--ensemble"], ["--run-dir", "x"], ["--resume=x"], ["--play"]):
+        code, err = exit_lines(lambda argv: plumbing.cli("sweep.py", sweep.parse_args, argv), grid + option, capsys)
+        assert code == 2 and err == [f"sweep.py: error: {option[0]} is set by the grid; drop it"], err
+    assert not os.path.exists(tmp_path / "sweep")
+    monkeypatch.setenv("PYTHONPATH", "")
+    one_week = 7 * 24 * 60  # above the longest run measured here (a 1M fp32 BEL at 256-256 on an AVX2 EPYC, about 36 h)
+    assert sweep.executor(sweep.parse_args(grid)).parameters["timeout_min"] >= one_week
 
 
 def test_sweep_resumes_a_job_killed_mid_run(tmp_path, capsys):
@@ -4299,6 +4323,9 @@ def test_bench_precision_and_numerics_run_on_a_saved_state(first_run, capsys):
         ({"sigma": 0}, "config.json has sigma 0, where a run writes a number > 0"),
         ({"sigma": "0.2"}, 'config.json has sigma "0.2", where'),
         ({"tau": 2}, "config.json has tau 2, where a run writes a number in [0, 1]"),
+        ({"gamma": 1.5}, "config.json has gamma 1.5, where a run writes a number in [0, 1]"),
+        ({"lr": 0}, "config.json has lr 0, where a run writes a number > 0"),
+        ({"alpha": -0.5}, "config.json has alpha -0.5, where a run writes a number >= 0"),
     ]],
 ])
 def test_bench_and_numerics_bad_input_is_one_line_and_exit_2(script, argv, message, first_run, tmp_path, capsys):
@@ -4326,6 +4353,23 @@ def test_bench_and_numerics_bad_input_is_one_line_and_exit_2(script, argv, messa
     finally:
         torch.set_num_threads(threads)
     assert code == 2 and len(err) == 1 and message in err[0] and err[0].startswith(f"{script}.py: error:"), err
+
+
+def test_numerics_takes_the_settings_every_algorithm_writes():
+    """numerics.py's settings check passes the config of a run of every algorithm sweep.py runs, at
+    their edges too (bel-no-btt's alpha 0, gamma 1, tau 0 and 1), and refuses what is just past them."""
+    import numerics
+    import sweep
+    import td3_baseline
+    for algo, (script, extra) in sweep.ALGOS.items():
+        module = bel if script == "bel" else td3_baseline
+        written = "td3" if script == "td3_baseline" else "td3-ensemble" if "--ensemble" in extra else "bel"
+        cfg = {**vars(module.parse_args(["--env", "HalfCheetah-v4", *extra])), "algo": written}
+        assert numerics.settings_problem(cfg) is None, algo
+        for edge in ({"gamma": 1.0}, {"tau": 0.0}, {"tau": 1.0}, {"alpha": 0.0}, {"lr": 1e-9}):
+            assert numerics.settings_problem({**cfg, **edge}) is None, (algo, edge)
+        for past in ({"gamma": 1.01}, {"tau": -0.01}, {"lr": 0.0}, {"batch_size": 1.0}):
+            assert numerics.settings_problem({**cfg, **past}), (algo, past)
 
 
 @pytest.mark.parametrize("mode, where", [(["--precision"], "precision"), (["--scaling"], "scaling"),
