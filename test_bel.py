@@ -4304,6 +4304,23 @@ def test_bench_precision_and_numerics_run_on_a_saved_state(first_run, capsys):
     assert all(v > 0 for v in drift["fp32 / bf16, same random stream"])
 
 
+def test_numerics_runs_on_a_td3_state(td3_run, capsys):
+    """numerics.py on td3_baseline.py's checkpoint (policy delay 2, eq. 4's actor loss): its one update steps the
+    actor too, so every loss has its row and each of the 12 layers' gradients its cosine."""
+    import numerics
+    assert json.load(open(os.path.join(td3_run, "config.json")))["policy_delay"] == 2
+    threads = torch.get_num_threads()
+    try:
+        numerics.main(["--state", td3_run, "--batches", "1", "--updates", "2", "--threads", "1"])
+    finally:
+        torch.set_num_threads(threads)
+    out = capsys.readouterr().out
+    errors = dict(re.findall(r"^\| (Q|actions|y|critic loss|actor loss) \| ([\d.e+-]+) \|", out, re.M))
+    cosines = re.findall(r"^\| actor layer \d (?:weight|bias) \| ([\d.]+) \|", out, re.M)
+    assert set(errors) == {"Q", "actions", "y", "critic loss", "actor loss"} and len(cosines) == 6, out
+    assert all(0.5 < float(c) <= 1 for c in cosines), out
+
+
 @pytest.mark.parametrize("script, argv, message", [
     ("bench", ["--brp-states", "1024"], "--brp-states does nothing for the table"),
     ("bench", ["--precision", "--matmul", "bf16"], "--matmul does nothing with --precision"),
