@@ -3972,7 +3972,7 @@ def test_ctrl_c_in_a_local_sweep_stops_each_job_safely(tmp_path):
 def test_sweep_starts_afresh_a_job_killed_before_its_first_checkpoint(tmp_path, capsys):
     """A job killed with kill -9 after its first evaluation and before its first checkpoint: a grid of
     other settings stops with one line and leaves the folder as it was; the same grid says the run
-    starts over, and the job again ends as a run never killed."""
+    starts over, runs it again, and it ends as a run never killed."""
     import sweep
     grid = ["--envs", "HalfCheetah-v4", "--seeds", "0", "--algos", "bel", "--out", str(tmp_path / "sweep"),
             *SWEEP_RUN[:-4], *SWEEP_RUN[-2:]]
@@ -4001,9 +4001,10 @@ def test_sweep_starts_afresh_a_job_killed_before_its_first_checkpoint(tmp_path, 
                            capsys)
     assert code == 2 and len(err) == 1 and err[0].startswith(f"sweep.py: error: {other} holds a run with --seed 0"), err
     shutil.rmtree(other)
-    sweep.parse_args(grid)
-    assert capsys.readouterr().err.splitlines() == [f"{job.run_dir} holds evaluations but no checkpoint.pt: it starts over"]
-    job()
+    sweep.main(grid)  # the sweep itself runs it, not counting it done
+    out = capsys.readouterr()
+    assert out.err.splitlines()[0] == f"{job.run_dir} holds evaluations but no checkpoint.pt: it starts over"
+    assert f"sweep of 1 runs in {tmp_path / 'sweep'}: 0 done, 1 to run (local)" in out.out.splitlines()
     assert sweep.status(job.run_dir) == "done"
     for name in ("eval.csv", "population.csv"):
         assert read_rows(job.run_dir, name) == read_rows(fresh, name)
