@@ -3963,8 +3963,9 @@ def test_ctrl_c_in_a_local_sweep_stops_each_job_safely(tmp_path):
     assert proc.returncode == 0 and "Traceback" not in out_text + err + logs, out_text + err + logs
     assert "Ctrl-C: each running job stops after its iteration with a checkpoint" in out_text
     assert "  HalfCheetah-v4__bel__seed0: resume" in out_text, out_text
-    assert out_text.strip().splitlines()[-1] == "stopped with 1 of 1 runs to finish; run the same command again to continue them"
-    assert sweep.status(str(run_dir)) == "resume"
+    assert out_text.strip().splitlines()[-2:] == [
+        "no finished runs to tabulate", "stopped with 1 of 1 runs to finish; run the same command again to continue them"]
+    assert sweep.status(str(run_dir)) == "resume" and not (out / "results.md").exists()  # a stopped run is in no table
     job_out = "".join(open(f).read() for f in glob.glob(str(out / "submitit" / "*" / "*.out")))
     assert "Ctrl-C: stopping after this iteration with a checkpoint" in job_out and "stopped at " in job_out, job_out
 
