@@ -4306,6 +4306,29 @@ def test_bench_precision_and_numerics_run_on_a_saved_state(first_run, capsys):
     assert all(v > 0 for v in drift["fp32 / bf16, same random stream"])
 
 
+def test_numerics_drift_is_eq_7_after_k_updates_on_one_stream(first_run, capsys):
+    """numerics.py's item b, fp32 against bf16 on one minibatch stream: at k = 10 and 20 updates, eq. 7 by hand
+    (the root mean square of the action difference on the 2000 buffer states, averaged over members) between an
+    fp32 and a bf16 learner each trained k updates in one go from the checkpoint on the stream of seed 10."""
+    import numerics
+    cfg = json.load(open(os.path.join(first_run, "config.json")))
+    ckpt = torch.load(os.path.join(first_run, "checkpoint.pt"), weights_only=False)
+    numerics.drift(cfg, ckpt, 20)
+    row = re.search(r"^\| fp32 / bf16, same random stream \| (.+) \|$", capsys.readouterr().out, re.M).group(1)
+    buffer = numerics.replay_buffer(cfg, ckpt)
+    on = buffer.sample(2000, torch.Generator().manual_seed(1))[0]
+    by_hand = []
+    for k in (10, 20):
+        actions = []
+        for matmul in ("fp32", "bf16"):
+            learner, actor_loss = numerics.rebuild(cfg, ckpt, matmul)
+            learner.train(buffer, k, actor_loss, torch.Generator().manual_seed(10))
+            with torch.no_grad():
+                actions.append(learner.pi(learner.actor, on.expand(learner.n, -1, -1)).double())
+        by_hand.append(((actions[0] - actions[1]) ** 2).mean(dim=(1, 2)).sqrt().mean().item())
+    assert row.split(" | ") == [f"{d:.2e}" for d in by_hand] and by_hand[0] > 0
+
+
 def test_numerics_runs_on_a_td3_state(td3_run, capsys):
     """numerics.py on td3_baseline.py's checkpoint (policy delay 2, eq. 4's actor loss): its one update steps the
     actor too, so every loss has its row and each of the 12 layers' gradients its cosine."""
