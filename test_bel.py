@@ -4329,6 +4329,35 @@ def test_numerics_drift_is_eq_7_after_k_updates_on_one_stream(first_run, capsys)
     assert row.split(" | ") == [f"{d:.2e}" for d in by_hand] and by_hand[0] > 0
 
 
+def test_numerics_one_update_is_the_relative_error_on_each_minibatch(first_run, capsys):
+    """numerics.py's item a over 3 minibatches: Q's row is the median and the largest of the three
+    |Q_bf16 - Q_fp32| / |Q_fp32| (Frobenius norms over members and batch) computed here from the
+    checkpoint's critic on the minibatches of the stream of seed 0; each gradient's worst cosine is at
+    most its median."""
+    import statistics
+    import numerics
+    from td3 import matmul_precision
+    cfg = json.load(open(os.path.join(first_run, "config.json")))
+    ckpt = torch.load(os.path.join(first_run, "checkpoint.pt"), weights_only=False)
+    numerics.single_update(cfg, ckpt, 3)
+    out = capsys.readouterr().out
+    buffer, gen, errors = numerics.replay_buffer(cfg, ckpt), torch.Generator().manual_seed(0), []
+    for _ in range(3):
+        obs, action = buffer.sample((cfg["n_offspring"], cfg["batch_size"]), gen)[:2]
+        torch.randn(action.shape, generator=gen)  # the target-policy noise the update draws next
+        q = {}
+        for matmul in ("fp32", "bf16"):
+            critic = numerics.rebuild(cfg, ckpt, matmul)[0]
+            with matmul_precision(matmul), torch.no_grad():
+                q[matmul] = critic.q(critic.critic, obs, action).double()
+        errors.append(((q["bf16"] - q["fp32"]).norm() / q["fp32"].norm()).item())
+    assert len(set(errors)) == 3
+    assert re.search(r"^\| Q \| ([\d.e+-]+) \| ([\d.e+-]+) \|$", out, re.M).groups() == (
+        f"{statistics.median(errors):.2e}", f"{max(errors):.2e}")
+    cosines = re.findall(r"^\| (?:actor|critic) layer \d (?:weight|bias) \| ([\d.]+) \| ([\d.]+) \|$", out, re.M)
+    assert len(cosines) == 12 and all(float(worst) <= float(median) for median, worst in cosines), out
+
+
 def test_numerics_runs_on_a_td3_state(td3_run, capsys):
     """numerics.py on td3_baseline.py's checkpoint (policy delay 2, eq. 4's actor loss): its one update steps the
     actor too, so every loss has its row and each of the 12 layers' gradients its cosine."""
