@@ -3915,7 +3915,8 @@ def test_sweep_takes_each_env_and_seed_once_and_none_of_the_grids_options(tmp_pa
 
 def test_sweep_resumes_a_job_killed_mid_run(tmp_path, capsys):
     """kill -9 of the sweep and its job mid-run; the same command again resumes the run from its
-    checkpoint and ends with the eval.csv returns of an uninterrupted run."""
+    checkpoint, keeping the rows written up to it as they were, and ends with the eval.csv returns of an
+    uninterrupted run."""
     import sweep
     cmd = sweep_cmd(tmp_path / "killed", "--total-steps", "1000", algos="bel", seeds="0")
     run_dir = tmp_path / "killed" / "HalfCheetah-v4__bel__seed0"
@@ -3934,9 +3935,12 @@ def test_sweep_resumes_a_job_killed_mid_run(tmp_path, capsys):
     whole = bel.train(bel.parse_args(job.argv + ["--run-dir", str(tmp_path / "whole")]))  # the same run, in one go
     killer.join()
     assert int(read_eval(run_dir)[-1]["steps"]) < 1000
+    saved = torch.load(run_dir / "checkpoint.pt", weights_only=False)["counters"]["env_steps"]
+    before = [r for r in read_eval(run_dir) if int(r["steps"]) <= saved]  # wall times too: resumed, not run again
     capsys.readouterr()
     sweep.main(cmd[2:])
     assert "0 done, 1 to run" in capsys.readouterr().out
+    assert before and read_eval(run_dir)[:len(before)] == before
     assert [r["return_mean"] for r in read_eval(run_dir)] == [r["return_mean"] for r in read_eval(whole)]
 
 
