@@ -4362,21 +4362,32 @@ def test_numerics_one_update_is_the_relative_error_on_each_minibatch(first_run, 
     assert len(cosines) == 12 and all(float(worst) <= float(median) for median, worst in cosines), out
 
 
-def test_numerics_runs_on_a_td3_state(td3_run, capsys):
-    """numerics.py on td3_baseline.py's checkpoint (policy delay 2, eq. 4's actor loss): its one update steps the
-    actor too, so every loss has its row and each of the 12 layers' gradients its cosine."""
+def test_numerics_runs_on_a_td3_state(td3_run, tmp_path, capsys, monkeypatch):
+    """numerics.py on td3_baseline.py's checkpoint (policy delay 2, eq. 4's actor loss) on the --threads
+    given: its one update steps the actor too, so every loss has its row and each actor layer's gradient
+    its cosine. --make-state makes such a state: a TD3 run at the paper's sizes to 100k env steps."""
     import numerics
+    import td3_baseline
     assert json.load(open(os.path.join(td3_run, "config.json")))["policy_delay"] == 2
-    threads = torch.get_num_threads()
+    threads, used = torch.get_num_threads(), []
+    monkeypatch.setattr(plumbing, "set_threads", lambda n, set_threads=plumbing.set_threads: used.append(n) or set_threads(n))
     try:
         numerics.main(["--state", td3_run, "--batches", "1", "--updates", "2", "--threads", "1"])
     finally:
         torch.set_num_threads(threads)
+    assert used == [1]
     out = capsys.readouterr().out
     errors = dict(re.findall(r"^\| (Q|actions|y|critic loss|actor loss) \| ([\d.e+-]+) \|", out, re.M))
     cosines = re.findall(r"^\| actor layer \d (?:weight|bias) \| ([\d.]+) \|", out, re.M)
     assert set(errors) == {"Q", "actions", "y", "critic loss", "actor loss"} and len(cosines) == 6, out
     assert all(0.5 < float(c) <= 1 for c in cosines), out
+    made = []
+    monkeypatch.setattr(td3_baseline, "main", made.append)
+    for extra, want in (([], None), (["--threads", "3"], 3)):
+        numerics.main(["--make-state", str(tmp_path / "state"), *extra])
+        args = td3_baseline.parse_args(made.pop())
+        assert (args.total_steps, list(args.hidden), args.batch_size, args.threads, args.run_dir) == (
+            100_000, [256, 256], 256, want, str(tmp_path / "state"))
 
 
 @pytest.mark.parametrize("script, argv, message", [
