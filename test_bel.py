@@ -4337,7 +4337,7 @@ def test_numerics_one_update_is_the_relative_error_on_each_minibatch(first_run, 
     """numerics.py's item a over 3 minibatches: Q's row is the median and the largest of the three
     |Q_bf16 - Q_fp32| / |Q_fp32| (Frobenius norms over members and batch) computed here from the
     checkpoint's critic on the minibatches of the stream of seed 0; each gradient's worst cosine is at
-    most its median."""
+    most its median. A BEL state's actor loss is eq. 8 against its center (spied)."""
     import statistics
     import numerics
     from td3 import matmul_precision
@@ -4356,6 +4356,14 @@ def test_numerics_one_update_is_the_relative_error_on_each_minibatch(first_run, 
                 q[matmul] = critic.q(critic.critic, obs, action).double()
         errors.append(((q["bf16"] - q["fp32"]).norm() / q["fp32"].norm()).item())
     assert len(set(errors)) == 3
+    given = []  # the actor loss of a BEL state is eq. 8 against its center, with the run's targets, sigma and alpha
+    spy = lambda center, targets, sigma, alpha: given.append((center.state_dict(), targets, sigma, alpha)) or "eq. 8"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(numerics, "btt_loss", spy)
+        assert numerics.rebuild(cfg, ckpt, "fp32")[1] == "eq. 8"
+    (center, targets, sigma, alpha), = given
+    assert targets is ckpt["generation"]["btt_targets"] and targets[0] is not None
+    assert (sigma, alpha) == (cfg["sigma"], cfg["alpha"]) and all(torch.equal(center[k], v) for k, v in ckpt["center"].items())
     assert re.search(r"^\| Q \| ([\d.e+-]+) \| ([\d.e+-]+) \|$", out, re.M).groups() == (
         f"{statistics.median(errors):.2e}", f"{max(errors):.2e}")
     cosines = re.findall(r"^\| (?:actor|critic) layer \d (?:weight|bias) \| ([\d.]+) \| ([\d.]+) \|$", out, re.M)
