@@ -4351,11 +4351,15 @@ def test_numerics_one_update_is_the_relative_error_on_each_minibatch(first_run, 
         torch.randn(action.shape, generator=gen)  # the target-policy noise the update draws next
         q = {}
         for matmul in ("fp32", "bf16"):
-            critic = numerics.rebuild(cfg, ckpt, matmul)[0]
+            learner = numerics.rebuild(cfg, ckpt, matmul)[0]
             with matmul_precision(matmul), torch.no_grad():
-                q[matmul] = critic.q(critic.critic, obs, action).double()
+                q[matmul] = learner.q(learner.critic, obs, action).double()
         errors.append(((q["bf16"] - q["fp32"]).norm() / q["fp32"].norm()).item())
     assert len(set(errors)) == 3
+    assert re.search(r"^\| Q \| ([\d.e+-]+) \| ([\d.e+-]+) \|$", out, re.M).groups() == (
+        f"{statistics.median(errors):.2e}", f"{max(errors):.2e}")
+    cosines = re.findall(r"^\| (?:actor|critic) layer \d (?:weight|bias) \| ([\d.]+) \| ([\d.]+) \|$", out, re.M)
+    assert len(cosines) == 12 and all(float(worst) <= float(median) for median, worst in cosines), out
     given = []  # the actor loss of a BEL state is eq. 8 against its center, with the run's targets, sigma and alpha
     spy = lambda center, targets, sigma, alpha: given.append((center.state_dict(), targets, sigma, alpha)) or "eq. 8"
     with pytest.MonkeyPatch.context() as mp:
@@ -4364,10 +4368,6 @@ def test_numerics_one_update_is_the_relative_error_on_each_minibatch(first_run, 
     (center, targets, sigma, alpha), = given
     assert targets is ckpt["generation"]["btt_targets"] and targets[0] is not None
     assert (sigma, alpha) == (cfg["sigma"], cfg["alpha"]) and all(torch.equal(center[k], v) for k, v in ckpt["center"].items())
-    assert re.search(r"^\| Q \| ([\d.e+-]+) \| ([\d.e+-]+) \|$", out, re.M).groups() == (
-        f"{statistics.median(errors):.2e}", f"{max(errors):.2e}")
-    cosines = re.findall(r"^\| (?:actor|critic) layer \d (?:weight|bias) \| ([\d.]+) \| ([\d.]+) \|$", out, re.M)
-    assert len(cosines) == 12 and all(float(worst) <= float(median) for median, worst in cosines), out
 
 
 def test_numerics_runs_on_a_td3_state(td3_run, tmp_path, capsys, monkeypatch):
