@@ -32,6 +32,7 @@ import subprocess
 import sys
 import threading
 import time
+import types
 import warnings
 
 import gymnasium as gym
@@ -3819,7 +3820,7 @@ def sweep_cmd(out, *extra, algos="bel,td3", seeds="0-1"):
             "--out", str(out), "--parallel", "2", *run, *extra]
 
 
-def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path, capsys):
+def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path, capsys, monkeypatch):
     """Every (env, algo, seed) of a grid is one job, with its own folder at a stable path, its env and
     seed. Two algos x one seed with the local executor: one finished run folder per job, the run
     options where each script takes them, results.md by plot.py; a second call trains nothing; one
@@ -3851,6 +3852,13 @@ def test_sweep_runs_the_grid_once_and_tabulates_it(tmp_path, capsys):
     sweep.main(sweep_cmd(out, "--threads", "2", seeds="0")[2:])  # another thread count is the same runs
     assert "2 done, 0 to run" in capsys.readouterr().out
     assert stamps == {name: os.path.getmtime(out / name / "eval.csv") for name in names}
+    ex = FakeExecutor()  # to SLURM, the same grid with seed 1 added: only seed 1's runs are submitted
+    monkeypatch.setattr(sweep, "executor", lambda args: ex)
+    sweep.main(sweep_cmd(out, "--cluster", "slurm", seeds="0-1")[2:])
+    printed = capsys.readouterr().out
+    assert "sweep of 4 runs in" in printed and "2 done, 2 to run (slurm)" in printed, printed
+    assert [os.path.basename(d) for d in ex.submitted] == ["HalfCheetah-v4__bel__seed1", "HalfCheetah-v4__td3__seed1"]
+    monkeypatch.undo()
     # Other settings over the same folders: one line naming the first folder and the setting, before any job.
     code, err = exit_lines(sweep.main, sweep_cmd(out, "--lr", "5e-4", "--hidden", "16,16", seeds="0")[2:], capsys)
     assert code == 2 and err == [f"sweep.py: error: {out}/HalfCheetah-v4__bel__seed0 holds a run with --hidden 8,8, "
@@ -4097,10 +4105,83 @@ def test_sweep_with_a_failed_job_exits_1_naming_it(tmp_path, capsys):
     assert "1 of 1 runs failed (HalfCheetah-v4__bel__seed0)" in printed.err.strip().splitlines()[-1]
 
 
+class FakeExecutor:
+    """submitit's executor as sweep.py uses it, without processes: each local job finishes on its
+    second poll, leaving a finished run's eval.csv and config.json (steps 600 of 600); submit_array
+    (SLURM) records the jobs it is given."""
+
+    def __init__(self):
+        self.in_flight, self.submitted, self.most = [], [], 0
+
+    def submit(self, job):
+        executor, polls = self, []
+
+        class Future:
+            paths = types.SimpleNamespace(stderr="log")
+
+            def done(self):
+                polls.append(1)
+                if len(polls) == 2:
+                    executor.in_flight.remove(job.run_dir)
+                    os.makedirs(job.run_dir)
+                    with open(os.path.join(job.run_dir, "eval.csv"), "w") as f:
+                        f.write("steps\n600\n")
+                    json.dump({"total_steps": 600}, open(os.path.join(job.run_dir, "config.json"), "w"))
+                return len(polls) >= 2
+
+            def result(self):
+                return job.run_dir
+
+        self.in_flight.append(job.run_dir)
+        self.submitted.append(job.run_dir)
+        self.most = max(self.most, len(self.in_flight))
+        return Future()
+
+    def submit_array(self, jobs):
+        self.submitted += [job.run_dir for job in jobs]
+        return [types.SimpleNamespace(job_id=f"4242_{i}") for i in range(len(jobs))]
+
+
+def test_local_sweep_runs_parallel_jobs_at_a_time_and_says_when_plot_cannot_tabulate(tmp_path, capsys, monkeypatch):
+    """--parallel N with the local executor: five jobs, each submitted once, N of them in flight while
+    enough are left (all five at N = 9), a next one as soon as one finishes. Then plot.py over the
+    finished runs: a run folder it cannot read is one line and exit 1; plot.py's own exit without
+    matplotlib (results.md written, no PNG) is not an error of the sweep."""
+    import plot
+    import sweep
+    tabulated = []
+    monkeypatch.setattr(sweep, "time", types.SimpleNamespace(sleep=lambda seconds: None))
+    monkeypatch.setattr(plot, "main", lambda argv: tabulated.append(argv))
+    names = [f"HalfCheetah-v4__bel__seed{s}" for s in range(5)]
+    for parallel, most in ((1, 1), (2, 2), (9, 5)):
+        ex = FakeExecutor()
+        monkeypatch.setattr(sweep, "executor", lambda args: ex)
+        cmd = sweep_cmd(tmp_path / f"parallel{parallel}", algos="bel", seeds="0-4")[2:]
+        cmd[cmd.index("--parallel") + 1] = str(parallel)
+        sweep.main(cmd)
+        assert [os.path.basename(d) for d in ex.submitted] == names and ex.most == most, (parallel, ex.most)
+        printed = capsys.readouterr().out
+        assert all(f"  {name}: done" in printed for name in names), printed
+        assert [os.path.basename(d) for d in tabulated.pop()[:5]] == names
+    for code, line in ((1, None), ("plot.py: error: x holds no eval.csv", "x holds no eval.csv")):
+        def stops(argv, code=code):
+            raise SystemExit(code)
+        monkeypatch.setattr(plot, "main", stops)
+        monkeypatch.setattr(sweep, "executor", lambda args: FakeExecutor())
+        cmd = sweep_cmd(tmp_path / f"plot{code != 1}", algos="bel", seeds="0")[2:]
+        if line is None:
+            sweep.main(cmd)
+            assert capsys.readouterr().err == ""
+        else:
+            code, err = exit_lines(sweep.main, cmd, capsys)
+            assert code == 1 and err == [f"sweep.py: error: plot.py could not tabulate the finished runs: {line}"], err
+
+
 def test_sweep_submits_to_slurm_with_its_flags(tmp_path):
     """No SLURM here: stand-ins for sbatch (it records the script it is given) and srun on PATH. The
     array job asks for the partition, time limit, CPUs, GPUs and parallelism given, and for the
-    signal before the time limit on which submitit checkpoints and requeues the job."""
+    signal before the time limit on which submitit checkpoints and requeues the job. --device cuda
+    is left to the nodes: this machine's lack of CUDA refuses only a local grid."""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     (bin_dir / "sbatch").write_text('#!/bin/bash\nfor a in "$@"; do [ -f "$a" ] && cat "$a" >> "$SBATCH_LOG"; done\n'
@@ -4111,11 +4192,17 @@ def test_sweep_submits_to_slurm_with_its_flags(tmp_path):
     log = tmp_path / "sbatch.log"
     env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "SBATCH_LOG": str(log)}
     cmd = sweep_cmd(tmp_path / "sweep", "--cluster", "slurm", "--partition", "gpu", "--time-min", "90",
-                    "--cpus", "4", "--gpus", "1")
+                    "--cpus", "4", "--gpus", "1", "--device", "cuda")  # checked where the jobs run, not here
     cmd[cmd.index("--parallel") + 1] = "3"
     proc = subprocess.run(cmd, cwd=HERE, capture_output=True, text=True, timeout=120, env=env)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.count("SLURM job 4242_") == 4
+    if not torch.cuda.is_available():
+        local = subprocess.run(sweep_cmd(tmp_path / "local", "--device", "cuda"), cwd=HERE, capture_output=True,
+                               text=True, timeout=120)
+        assert local.returncode == 2 and local.stderr.strip().splitlines() == [
+            "sweep.py: error: HalfCheetah-v4__bel__seed0: --device cuda was asked for but torch sees no CUDA device; "
+            "use --device cpu"], local.stderr
     script = log.read_text()
     for line in ("#SBATCH --array=0-3%3", "#SBATCH --partition=gpu", "#SBATCH --time=90",
                  "#SBATCH --cpus-per-task=4", "#SBATCH --gpus-per-node=1", "#SBATCH --signal=USR2@"):
