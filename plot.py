@@ -15,6 +15,7 @@ import csv
 import json
 import math
 import os
+import re
 import sys
 from collections import defaultdict
 
@@ -195,6 +196,11 @@ SETTINGS = ("batch_size", "lr", "n_offspring", "eval_every", "eval_episodes", "m
             "btt_max_delta", "alpha", "sigma", "gamma", "tau", "expl_noise", "policy_noise", "noise_clip")
 
 
+def in_order(label):
+    """A sort key that reads the numbers in a label as numbers: 'bel (8-8)' before 'bel (16-16)'."""
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", label)]
+
+
 def with_size(algo, hidden):
     """The label with the network's layer sizes among its tags: 'bel (64-64)', 'bel (literal eq. 6, 256-256)'."""
     size = "-".join(map(str, hidden))
@@ -229,7 +235,7 @@ def group_runs(runs):
                 raise SystemExit(f"plot.py: error: {seen[r['seed']]} and {r['path']} are both the {algo} run on {env} of "
                                  f"seed {r['seed']}: give one of them")
             seen[r["seed"]] = r["path"]
-    return dict(sorted(groups.items()))
+    return dict(sorted(groups.items(), key=lambda item: (item[0][0], in_order(item[0][1]))))
 
 
 def returns_at(runs, steps):
@@ -335,7 +341,7 @@ def plot_diversity(plt, runs, path):
     rows = defaultdict(list)
     for run in runs:
         rows[f"{run['env']}: {run['algo']}"] += [r for r in run["population"] if r["btt_target"] not in ("", "nan")]
-    rows = {name: group for name, group in sorted(rows.items()) if group}
+    rows = {name: group for name, group in sorted(rows.items(), key=lambda item: in_order(item[0])) if group}
     if not rows:
         return False
     legend_rows = (len(rows) + 2) // 2  # the groups and the diagonal, two to a row, below the panels
@@ -364,12 +370,12 @@ def plot_center_weights(plt, runs, path):
     if not runs:
         return False
     envs = sorted({r["env"] for r in runs})
-    algos = sorted({r["algo"] for r in runs})
+    algos = sorted({r["algo"] for r in runs}, key=in_order)
     colors = dict(zip(algos, plt.rcParams["axes.prop_cycle"].by_key()["color"] * len(algos)))
     fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.6), squeeze=False)
     for ax, env in zip(axes[0], envs):
         drawn = set()
-        for r in sorted((r for r in runs if r["env"] == env), key=lambda r: (r["algo"], r["seed"])):
+        for r in sorted((r for r in runs if r["env"] == env), key=lambda r: (in_order(r["algo"]), r["seed"])):
             name = None if r["algo"] in drawn else r["algo"]
             drawn.add(r["algo"])
             if r["generations"]:

@@ -3329,22 +3329,23 @@ def test_plot_of_bad_options_is_one_line_and_exit_2(first_run, tmp_path, capsys)
 def test_plot_gives_a_row_per_network_size(checkpointed_runs, tmp_path, capsys, monkeypatch):
     """Two bel runs of seed 0 on one env, 16-16 and 8-8: not one row of two seeds 0 but a row per size,
     the size among the label's tags (after bf16 where it is there), each with its own run's final, in
-    the table and the plots; --compare takes those labels. Only where the sizes vary on that env. Runs
+    the table and the plots, the smaller size first; --compare takes those labels. Only where the sizes vary on that env. Runs
     of one size that differ in another setting are still refused, and a run without hidden among sizes."""
     import plot
     pyplot = argparse.Namespace()  # a stand-in, so that the plots' labels are checked without matplotlib too
     monkeypatch.setitem(sys.modules, "matplotlib", argparse.Namespace(use=lambda backend: None, pyplot=pyplot))
     monkeypatch.setitem(sys.modules, "matplotlib.pyplot", pyplot)
     drawn = {}
-    monkeypatch.setattr(plot, "plot_curves", lambda plt, groups, path: drawn.update(curves=sorted(a for _, a in groups)))
+    monkeypatch.setattr(plot, "plot_curves", lambda plt, groups, path: drawn.update(curves=[a for _, a in groups]))
     for name in ("diversity", "center_weights"):
         monkeypatch.setattr(plot, f"plot_{name}", lambda plt, runs, path, name=name:
-                            drawn.update({name: sorted(r["algo"] for r in runs)}))
+                            drawn.update({name: {r["algo"] for r in runs}}))
     plot.main([*checkpointed_runs, "--out", str(tmp_path / "out")])
-    assert drawn == dict.fromkeys(("curves", "diversity", "center_weights"), ["bel (16-16)", "bel (8-8)"])
+    assert drawn == {"curves": ["bel (8-8)", "bel (16-16)"], **dict.fromkeys(("diversity", "center_weights"),
+                                                                               {"bel (8-8)", "bel (16-16)"})}
     rows = [line.split(" | ") for line in (tmp_path / "out" / "results.md").read_text().splitlines()[2:]]
     finals = [f"{float(read_eval(d)[-1]['return_mean']):.1f}" for d in checkpointed_runs]
-    assert [(r[1], r[2], r[6]) for r in rows] == [("bel (16-16)", "0", finals[0]), ("bel (8-8)", "0", finals[1])]
+    assert [(r[1], r[2], r[6]) for r in rows] == [("bel (8-8)", "0", finals[1]), ("bel (16-16)", "0", finals[0])]
     capsys.readouterr()
     plot.main([*checkpointed_runs, "--compare", "bel (8-8)", "bel (16-16)"])
     assert capsys.readouterr().out.startswith("HalfCheetah-v4: bel (8-8) above bel (16-16) at ")
@@ -3354,7 +3355,7 @@ def test_plot_gives_a_row_per_network_size(checkpointed_runs, tmp_path, capsys, 
         plot.group_runs(runs)
     elsewhere = plot.load_run(fake_run(tmp_path, 0, [100], [1.0], hidden=[8, 8], matmul="bf16", env="HalfCheetah-v4"))
     assert list(plot.group_runs(runs[::2] + [elsewhere])) == [
-        ("HalfCheetah-v4", "td3 (bf16)"), ("Pendulum-v1", "td3 (bf16, 16-16)"), ("Pendulum-v1", "td3 (bf16, 8-8)")]
+        ("HalfCheetah-v4", "td3 (bf16)"), ("Pendulum-v1", "td3 (bf16, 8-8)"), ("Pendulum-v1", "td3 (bf16, 16-16)")]
     unsized = plot.load_run(fake_run(tmp_path, 1, [100], [1.0], matmul="bf16"))
     with pytest.raises(SystemExit, match=rf"{re.escape(unsized['path'])}/config.json has no hidden, and other td3 \(bf16\) "
                                          "runs on Pendulum-v1 ran at other sizes; give plot.py the runs of one size"):
