@@ -4,6 +4,7 @@ weight against env steps (what BRP's step does to it).
 
     python plot.py runs/* [--out results] [--until ENV_STEPS] [--weights-also OLDER_RUNS...]
     python plot.py runs/* --compare bel td3-ensemble [--thresholds 3000,5000] [--until ENV_STEPS]
+    python plot.py runs/* --mechanisms [--until ENV_STEPS]
 
 Runs are grouped by env and algorithm (config.json), a group per network size where one algorithm
 ran at several, and the seeds of a group must share their settings (lambda, lr, ...); curves are
@@ -35,6 +36,13 @@ def finite(text):
     return value
 
 
+def finite_or_empty(text):
+    return text if text == "" else finite(text)
+
+
+# What BRP's step measured and each offspring's return (population.csv; not in older runs, and no step
+# where there is no BRP): read by --mechanisms where they are there.
+MEASURED = ("brp_divergence_heldout", "brp_max_step", "brp_low_sens_share", "return")
 # The columns plot.py reads from each of a run's CSVs, and the type each holds (population.csv's are
 # all empty in generation 0, which has no targets).
 COLUMNS = {"eval.csv": {"steps": int, "generation": int, "wall_time": finite, "return_mean": finite},
@@ -49,9 +57,11 @@ def read_run_csv(path):
     for i, row in enumerate(rows, start=2):
         if None in row or None in row.values():
             raise ValueError(f"{name} line {i} has {'more' if None in row else 'fewer'} fields than its header")
-        checks = {**COLUMNS[name], **{k: finite for k in row if k.startswith("center_max_w")}}
-        if name == "population.csv" and all(row.get(c) == "" for c in checks if c != "generation"):
-            checks = {"generation": int}
+        measured = {k: finite_or_empty for k in row if name == "population.csv" and k in MEASURED}
+        checks = {**COLUMNS[name], **measured,
+                  **{k: finite for k in row if k.startswith("center_max_w") or k == "center_rare_units"}}
+        if name == "population.csv" and all(row.get(c) == "" for c in COLUMNS[name] if c != "generation"):
+            checks = {"generation": int, **measured}
         for column, kind in checks.items():
             value = row.get(column)
             try:
@@ -316,6 +326,73 @@ def compare(groups, a, b, thresholds=()):
     return lines
 
 
+EPS = 5e-3  # brp.brp's eps, which bel.py keeps: each BRP offspring's divergence is within it of its target
+
+
+def ranks(x):
+    return np.argsort(np.argsort(x)).astype(float)
+
+
+def mechanisms(run):
+    """What each mechanism did in a BEL run, from its population.csv and generations.csv: BRP
+    (Algorithm 1: divergence on its search states against the target, on held-out states, the step's
+    largest entry and its share on the least sensitive 1% of parameters), BTT (eq. 8: divergence after
+    training against its target), which offspring the rank weights favour (Spearman's rank correlation of
+    return with each target within a generation, mean +- s.e. over generations) and the center at its
+    last generation. Lines of text."""
+    rows = [r for r in run["population"] if r["brp_target"] != ""]
+    name = f"{run['path']} ({run['env']}, {run['algo']}, seed {run['seed']})"
+    if not rows:
+        return [f"{name}: no BRP or BTT targets in population.csv"]
+
+    def column(key):  # None where the run did not write it (older runs, or no BRP step to measure)
+        values = [r.get(key) or "" for r in rows]
+        return np.array([float(v) for v in values]) if all(values) else None
+
+    target, reached, heldout, step, low = map(column, ("brp_target", "brp_divergence", "brp_divergence_heldout",
+                                                       "brp_max_step", "brp_low_sens_share"))
+    btt, trained, returns = map(column, ("btt_target", "trained_divergence", "return"))
+    generation = np.array([int(r["generation"]) for r in rows])
+    lines = [f"{name}: {len(set(generation))} generations with targets, {len(rows)} offspring"]
+    if target.max() > 0:
+        miss = np.abs(reached - target)
+        brp = f"  BRP: {np.count_nonzero(miss <= EPS)} of {len(rows)} within {EPS:g} of the target (largest miss {miss.max():.5f})"
+        if heldout is not None:
+            ratio, wide = heldout[target > 0] / target[target > 0], target > 0.05
+            brp += f"; held-out divergence / target {np.median(ratio):.2f} at the median ({ratio.min():.2f}-{ratio.max():.2f})"
+            if wide.any():
+                brp += f", {np.median(heldout[wide] / target[wide]):.2f} over the {np.count_nonzero(wide)} with a target above 0.05"
+        if step is not None:
+            brp += (f"; largest step {np.median(step):.3g} at the median ({step.max():.3g} at most), share on the least "
+                    f"sensitive 1% {np.median(low):.1%} at the median ({low.max():.1%} at most)")
+        lines.append(brp)
+    else:
+        lines.append("  BRP: none (every target 0)")
+    lines.append(f"  BTT: divergence after training against its target, correlation {np.corrcoef(btt, trained)[0, 1]:.3f}, "
+                 f"mean |trained - target| {np.abs(trained - btt).mean():.3f}")
+    if returns is not None:
+        chosen = [generation == g for g in sorted(set(generation))]
+
+        def spearman(values):
+            rho = np.array([np.corrcoef(ranks(returns[m]), ranks(values[m]))[0, 1] for m in chosen])
+            return f"{rho.mean():.2f}" + (f" ± {rho.std(ddof=1) / math.sqrt(len(rho)):.2f}" if len(rho) > 1 else "")
+
+        near = sum(returns[m].argmax() == btt[m].argmin() for m in chosen)
+        far = sum(returns[m].argmax() == btt[m].argmax() for m in chosen)
+        brp_part = f"the BRP target {spearman(target)}, " if target.max() > 0 else ""
+        lines.append(f"  returns: rank correlation within a generation with {brp_part}the BTT target {spearman(btt)}; best "
+                     f"return at the lowest BTT target in {near} of {len(chosen)} generations, at the highest in {far}")
+    if run["generations"]:
+        last = run["generations"][-1]
+        widths = " / ".join(f"{float(last[k]):.3g}" for k in sorted((k for k in last if k.startswith("center_max_w")),
+                                                                     key=lambda k: int(k[len("center_max_w"):])))
+        rare = f"; rare units on BRP's states {float(last['center_rare_units']):.1%}" if last.get("center_rare_units") else ""
+        lines.append(f"  center at {last['env_steps']} env steps: largest |w| per layer {widths}{rare}")
+    elif run["center"] is not None:
+        lines.append(f"  center.pt: largest |w| {run['center']:.3g}")
+    return lines
+
+
 def plot_curves(plt, groups, path):
     envs = sorted({env for env, _ in groups})
     fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.6), squeeze=False)
@@ -409,6 +486,9 @@ def main(argv=None):
                         "evaluations above or below every seed, the means over them; writes no file")
     p.add_argument("--thresholds", default=None, metavar="R1,R2,...",
                    help="with --compare: the first evaluation of each seed at or above each of these returns")
+    p.add_argument("--mechanisms", action="store_true",
+                   help="print what BRP, BTT and the rank weights did in each BEL run (population.csv, "
+                        "generations.csv) instead of the table; writes no file")
 
     def usage_error(message):  # one line, as every script here
         print(f"plot.py: error: {message}", file=sys.stderr)
@@ -431,6 +511,8 @@ def main(argv=None):
         usage_error(f"--thresholds takes returns separated by commas, such as 3000,5000, got {args.thresholds!r}")
     if args.compare and args.weights_also:
         usage_error("--weights-also goes with the plots, not with --compare")
+    if args.mechanisms and (args.compare or args.weights_also):
+        usage_error(f"--mechanisms goes alone, not with {'--compare' if args.compare else '--weights-also'}")
     if args.compare and args.compare[0] == args.compare[1]:
         usage_error(f"--compare takes two different rows, got {args.compare[0]!r} twice")
     for path in args.runs + args.weights_also:
@@ -460,6 +542,9 @@ def main(argv=None):
             labels = ", ".join(sorted({f"'{algo}'" for _, algo in groups}))
             usage_error(f"no env has both {args.compare[0]!r} and {args.compare[1]!r} among these runs; their rows: {labels}")
         print("\n".join(lines))
+        return
+    if args.mechanisms:
+        print("\n".join(line for run in runs for line in mechanisms(run)))
         return
     text = table(groups)
     try:

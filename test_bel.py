@@ -3375,6 +3375,72 @@ def test_plot_counts_a_seed_once(first_run, tmp_path, capsys):
     assert not os.path.exists(tmp_path / "out")
 
 
+def test_plot_mechanisms_reads_what_brp_btt_and_the_rank_weights_did(tmp_path, capsys):
+    """plot.py --mechanisms on a population.csv built here, each figure worked out by hand: 6 BRP
+    offspring in 2 generations, 5 within eps (misses 0.001-0.006), held-out / target ratios 1..6
+    (median 3.5; over targets above 0.05 the ratios 2, 3, 5, 6), steps and shares with known medians,
+    trained = 2 x BTT target (correlation 1, mean |trained - target| = mean target), returns rising
+    with the BRP target in one generation and falling in the other (Spearman +1, -1: 0 +- 1.00) and
+    falling with the BTT target in both (-1 +- 0), so the best return is at the lowest BTT target in 2
+    of 2; the center's widths and rare units from the last generations.csv row. eps is brp.brp's. A
+    run without BRP and an older one without the step's columns give what they hold; --mechanisms
+    beside --compare, and a return that is not a number, are one line."""
+    import inspect
+    import brp
+    import plot
+    assert plot.EPS == inspect.signature(brp.brp).parameters["eps"].default
+    brp_target = [0.02, 0.06, 0.1, 0.03, 0.08, 0.09]
+    reached = [0.021, 0.064, 0.106, 0.03, 0.083, 0.09]
+    ratio = [1, 2, 3, 4, 5, 6]
+    btt = [0.9, 0.5, 0.2, 0.1, 0.4, 0.7]
+    returns = [1, 2, 3, 3, 2, 1]
+    steps, shares = [1, 2, 3, 4, 5, 10], [0.01, 0.02, 0.03, 0.04, 0.05, 0.5]
+    bel_cfg = dict(algo="bel", alpha=1.0, brp_max_delta=0.1, recombine="linear", brp_step="authors")
+
+    def bel_run(rows, header, generations=True, **cfg):
+        run = fake_run(tmp_path, 0, [1000, 2000], [1.0, 2.0], **{**bel_cfg, **cfg})
+        with open(os.path.join(run, "population.csv"), "w") as f:
+            f.write(",".join(header) + "\n" + "".join(",".join(map(str, r)) + "\n" for r in rows))
+        if generations:
+            with open(os.path.join(run, "generations.csv"), "w") as f:
+                f.write("generation,env_steps,center_max_w1,center_max_w2,center_max_w3,center_rare_units\n"
+                        "1,2000,9,9,9,0.5\n2,3000,1.5,22.5,0.125,0.25\n")
+        return run
+
+    header = ["generation", "offspring", "brp_target", "brp_divergence", "brp_divergence_heldout", "brp_max_step",
+              "brp_low_sens_share", "btt_target", "trained_divergence", "return"]
+    first = [[0, i, "", "", "", "", "", "", "", 5] for i in range(3)]  # generation 0: no targets
+    rows = first + [[1 + i // 3, i % 3, brp_target[i], reached[i], brp_target[i] * ratio[i], steps[i], shares[i], btt[i],
+                     2 * btt[i], returns[i]] for i in range(6)]
+    full = bel_run(rows, header)
+    no_brp = bel_run(first + [[1 + i // 3, i % 3, 0.0, 0.0, 0.0, "", "", btt[i], 2 * btt[i], returns[i]] for i in range(6)],
+                     header, brp_max_delta=0.0)
+    old = bel_run([r[:4] + r[7:9] for r in rows], header[:4] + header[7:9], generations=False, brp_step="literal")
+    plot.main([full, no_brp, old, "--mechanisms"])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[:5] == [
+        f"{full} (Pendulum-v1, bel, seed 0): 2 generations with targets, 6 offspring",
+        "  BRP: 5 of 6 within 0.005 of the target (largest miss 0.00600); held-out divergence / target 3.50 at the "
+        "median (1.00-6.00), 4.00 over the 4 with a target above 0.05; largest step 3.5 at the median (10 at most), "
+        "share on the least sensitive 1% 3.5% at the median (50.0% at most)",
+        f"  BTT: divergence after training against its target, correlation 1.000, mean |trained - target| {sum(btt) / 6:.3f}",
+        "  returns: rank correlation within a generation with the BRP target 0.00 ± 1.00, the BTT target -1.00 ± 0.00; "
+        "best return at the lowest BTT target in 2 of 2 generations, at the highest in 0",
+        "  center at 3000 env steps: largest |w| per layer 1.5 / 22.5 / 0.125; rare units on BRP's states 25.0%"], lines
+    assert lines[5:] == [  # in the table's row order
+        f"{old} (Pendulum-v1, bel (literal eq. 6), seed 0): 2 generations with targets, 6 offspring",
+        "  BRP: 5 of 6 within 0.005 of the target (largest miss 0.00600)", lines[2],
+        f"{no_brp} (Pendulum-v1, bel (no BRP), seed 0): 2 generations with targets, 6 offspring",
+        "  BRP: none (every target 0)", lines[2],
+        "  returns: rank correlation within a generation with the BTT target -1.00 ± 0.00; best return at the lowest "
+        "BTT target in 2 of 2 generations, at the highest in 0", lines[4]], lines
+    code, err = exit_lines(plot.main, [full, "--mechanisms", "--compare", "bel", "td3"], capsys)
+    assert code == 2 and err == ["plot.py: error: --mechanisms goes alone, not with --compare"], err
+    bad = bel_run([r[:-1] + ["x"] if r[0] == 2 else r for r in rows], header)
+    code, err = exit_lines(plot.main, [bad, "--mechanisms"], capsys)
+    assert code == f"plot.py: error: {bad} is not a complete run folder (population.csv line 8: return is 'x'); copy it again from its run"
+
+
 def fake_run(root, seed, steps, returns, wall=600.0, **settings):
     """A run folder with only what plot.py reads: config.json and eval.csv (`wall`: the wall time of
     every row, or a list of one per row)."""
