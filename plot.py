@@ -2,8 +2,8 @@
 (like Appendix Table 1), BTT's diversity picture (Appendix Figure 1(b)) and the center's largest
 weight against env steps (what BRP's step does to it).
 
-    python plot.py runs/* [--out results] [--until ENV_STEPS] [--weights-also OLDER_RUNS...]
-    python plot.py runs/* --compare bel td3-ensemble [--thresholds 3000,5000] [--until ENV_STEPS]
+    python plot.py runs/* [--out results] [--until ENV_STEPS | --until-updates N] [--weights-also OLDER_RUNS...]
+    python plot.py runs/* --compare bel td3-ensemble [--thresholds 3000,5000] [--until ENV_STEPS | --until-updates N]
     python plot.py runs/* --mechanisms [--until ENV_STEPS]
 
 Runs are grouped by env and algorithm (config.json), a group per network size where one algorithm
@@ -45,7 +45,7 @@ def finite_or_empty(text):
 MEASURED = ("brp_divergence_heldout", "brp_max_step", "brp_low_sens_share", "return")
 # The columns plot.py reads from each of a run's CSVs, and the type each holds (population.csv's are
 # all empty in generation 0, which has no targets).
-COLUMNS = {"eval.csv": {"steps": int, "generation": int, "wall_time": finite, "return_mean": finite},
+COLUMNS = {"eval.csv": {"steps": int, "generation": int, "updates": int, "wall_time": finite, "return_mean": finite},
            "population.csv": {"generation": int, "brp_target": finite, "brp_divergence": finite, "btt_target": finite,
                               "trained_divergence": finite},
            "generations.csv": {"generation": int, "env_steps": int}}
@@ -125,10 +125,13 @@ def config_problem(cfg):
               "eval_every": (lambda x: count(x, 1), "a whole number >= 1")}
     optional = {"algo": (text, "a string"), "total_steps": (lambda x: count(x, 1), "a whole number >= 1"),
                 "matmul": (text, "a string"), "git": (commit, "a commit and whether it was dirty"),
+                "n_offspring": (lambda x: count(x, 1), "a whole number >= 1"),
                 "hidden": (lambda x: isinstance(x, list) and len(x) > 0 and all(count(v, 1) for v in x),
                            "a list of layer sizes"),
                 "resumed_with": (lambda x: isinstance(x, list) and all(commit(c, known=False) for c in x),
                                  "a list of commits")}
+    if cfg.get("algo", "bel") != "td3":
+        needed["n_offspring"] = (lambda x: count(x, 1), "a whole number >= 1")
     if cfg.get("algo", "bel") == "bel":
         needed.update({"alpha": (number, "a number"), "brp_max_delta": (number, "a number"),
                        "recombine": (text, "a string")})
@@ -142,10 +145,18 @@ def config_problem(cfg):
     return None
 
 
-def load_run(path, until=None):
-    """A run folder as a dict: env, algo, seed, eval grid steps and returns, population rows. With
-    `until`, the run as it stood at that many env steps: its evaluations up to that grid step, and
-    the generations finished by then; the final center.pt is then not the run's, so it is left out."""
+def learners(cfg):
+    """How many learners share the run's updates: each of eval.csv's updates is one batched step of
+    all n_offspring learners (BEL, TD3-Ensemble), or one of TD3's."""
+    return 1 if cfg.get("algo", "bel") == "td3" else cfg["n_offspring"]
+
+
+def load_run(path, until=None, until_updates=None):
+    """A run folder as a dict: env, algo, seed, eval grid steps and returns, gradient updates in all
+    (of every learner), population rows. With `until`, the run as it stood at that many env steps: its
+    evaluations up to that grid step, and the generations finished by then; with `until_updates`, at
+    its last evaluation with at most that many updates in all. The final center.pt is then not the
+    run's, so it is left out."""
     pop_path, gen_path = os.path.join(path, "population.csv"), os.path.join(path, "generations.csv")
     try:
         with open(os.path.join(path, "config.json")) as f:
@@ -168,19 +179,25 @@ def load_run(path, until=None):
         steps = int(row["steps"])
         return total if total is not None and steps >= total else steps // every * every
 
-    cut = until is not None and rows and grid(rows[-1]) > until
+    def kept(row):
+        return grid(row) <= until if until_updates is None else int(row["updates"]) * learners(cfg) <= until_updates
+
+    cut = (until is not None or until_updates is not None) and bool(rows) and not kept(rows[-1])
     if cut:
-        rows = [r for r in rows if grid(r) <= until]
+        rows = [r for r in rows if kept(r)]
         if not rows:
-            raise SystemExit(f"plot.py: error: {path} has no evaluation at or before --until {until}")
+            budget = f"--until {until}" if until_updates is None else f"--until-updates {until_updates}"
+            raise SystemExit(f"plot.py: error: {path} has no evaluation at or before {budget}")
         last = int(rows[-1]["generation"])  # the generation under way then, kept as a resume keeps it
         population = [r for r in population if int(r["generation"]) < last]
         generations = [g for g in generations if int(g["generation"]) <= last]
     steps = np.array([grid(r) for r in rows])
     return {"path": path, "env": cfg["env"], "algo": label(cfg), "seed": cfg["seed"], "code": code(cfg), "config": cfg,
             "steps": steps, "returns": np.array([float(r["return_mean"]) for r in rows]),
+            "updates": np.array([int(r["updates"]) * learners(cfg) for r in rows], dtype=np.int64),
             "wall_time": float(rows[-1]["wall_time"]) if rows else float("nan"),
-            "population": population, "generations": generations, "center": None if cut else center_max_w(path)}
+            "population": population, "generations": generations, "center": None if cut else center_max_w(path),
+            "cut": cut}
 
 
 def center_max_w(path):
@@ -480,6 +497,10 @@ def main(argv=None):
     p.add_argument("--until", type=int, default=None, metavar="ENV_STEPS",
                    help="read the runs as they stood at this many env steps (their evaluations up to that grid "
                         "step): runs of different lengths compared at one budget")
+    p.add_argument("--until-updates", type=int, default=None, metavar="N",
+                   help="read the runs as they stood at their last evaluation with at most N gradient updates in all "
+                        "(each learner's: BEL's and TD3-Ensemble's n_offspring, TD3's one): runs compared per "
+                        "gradient step")
     p.add_argument("--compare", nargs=2, metavar=("LABEL", "OTHER"),
                    help="print how the row LABEL (e.g. 'bel') compares with OTHER (e.g. 'td3-ensemble') on each env "
                         "instead of the table: evaluations with the higher seed mean, Welch's t of the finals, "
@@ -503,6 +524,10 @@ def main(argv=None):
             usage_error(f"{twice[0]} is given twice{where}: each run counts once")
     if args.until is not None and args.until <= 0:
         usage_error(f"--until must be a positive number of env steps, got {args.until}")
+    if args.until_updates is not None and args.until_updates <= 0:
+        usage_error(f"--until-updates must be a positive number of gradient updates, got {args.until_updates}")
+    if args.until is not None and args.until_updates is not None:
+        usage_error("--until and --until-updates each set the budget: give one")
     if args.thresholds is not None and not args.compare:
         usage_error("--thresholds goes with --compare LABEL OTHER")
     try:
@@ -518,12 +543,12 @@ def main(argv=None):
     for path in args.runs + args.weights_also:
         if not os.path.isdir(path):
             usage_error(f"{path} is not a folder; give run folders written by bel.py or td3_baseline.py")
-    weights_only = [load_run(path, args.until) for path in args.weights_also]  # all read before any file is written
+    weights_only = [load_run(path, args.until, args.until_updates) for path in args.weights_also]  # all read before any file is written
     for run in weights_only:
         if not run["algo"].startswith("bel"):
             usage_error(f"{run['path']} is a {run['algo']} run; --weights-also takes BEL runs, whose centers "
                         "center_weights.png draws")
-    loaded = [load_run(path, args.until) for path in args.runs]
+    loaded = [load_run(path, args.until, args.until_updates) for path in args.runs]
     runs = [run for run in loaded if len(run["returns"])]  # not those still before their first evaluation
     if not runs:
         usage_error(f"none of the {len(loaded)} runs has an evaluation yet" if len(loaded) > 1 else
@@ -534,6 +559,9 @@ def main(argv=None):
         elif args.until is not None and run["steps"][-1] < args.until:
             print(f"plot.py: {run['path']} ends at {run['steps'][-1]} env steps, before --until {args.until}: read at "
                   "its last evaluation", file=sys.stderr)
+        elif args.until_updates is not None and not run["cut"] and run["updates"][-1] < args.until_updates:
+            print(f"plot.py: {run['path']} ends at {run['updates'][-1]} updates in all, before --until-updates "
+                  f"{args.until_updates}: read at its last evaluation", file=sys.stderr)
     groups = group_runs(runs)
     runs = [run for group in groups.values() for run in group]  # under their rows' labels
     if args.compare:

@@ -3207,6 +3207,46 @@ def test_plot_until_reads_a_run_as_it_stood_then(first_run, tmp_path, capsys):
         assert e.value.code == 2
 
 
+def test_plot_until_updates_reads_runs_per_gradient_step(tmp_path, capsys):
+    """plot.py --until-updates N: each run at its last evaluation whose updates in all (eval.csv's
+    updates times the learners: TD3-Ensemble's 5, TD3's 1) are at most N, worked out here by hand;
+    a run that ends below N is read at its end with a line that says so. A budget below a run's first
+    evaluation, a config without n_offspring, N <= 0 and --until beside it: one line each."""
+    import plot
+    steps = [100, 200, 300, 400]
+    fake_run(tmp_path, 0, steps, [1.0, 2.0, 3.0, 4.0], updates=[0, 100, 200, 300], algo="td3")
+    fake_run(tmp_path, 0, steps, [5.0, 6.0, 7.0, 8.0], updates=[0, 40, 80, 120], algo="td3-ensemble")  # 0/200/400/600 in all
+    runs = [str(tmp_path / d) for d in sorted(os.listdir(tmp_path))]
+
+    def rows(budget):
+        try:
+            plot.main([*runs, "--until-updates", str(budget), "--out", str(tmp_path / "out")])
+        except SystemExit as e:  # no matplotlib: the table is written all the same
+            assert e.code == 1
+        table = (tmp_path / "out" / "results.md").read_text().splitlines()[2:]
+        return [tuple(c.strip() for c in line.split("|")[2:7]) for line in table], capsys.readouterr().err
+    table, err = rows(300)
+    assert table == [("td3", "0", "400", "4.0 ± 0.0", "4.0 ± 0.0"), ("td3-ensemble", "0", "200", "6.0 ± 0.0", "6.0 ± 0.0")]
+    assert "ends at" not in err
+    table, err = rows(500)
+    assert table == [("td3", "0", "400", "4.0 ± 0.0", "4.0 ± 0.0"), ("td3-ensemble", "0", "300", "7.0 ± 0.0", "7.0 ± 0.0")]
+    assert f"plot.py: {runs[0]} ends at 300 updates in all, before --until-updates 500: read at its last evaluation" in err
+    table, err = rows(800)
+    assert table[1] == ("td3-ensemble", "0", "400", "8.0 ± 0.0", "8.0 ± 0.0")
+    assert f"plot.py: {runs[1]} ends at 600 updates in all, before --until-updates 800: read at its last evaluation" in err
+    late = fake_run(tmp_path, 1, [100, 200], [1.0, 2.0], updates=[50, 150], algo="td3")
+    with pytest.raises(SystemExit, match=rf"^plot\.py: error: {re.escape(late)} has no evaluation at or before --until-updates 10$"):
+        plot.load_run(late, until_updates=10)
+    cfg = json.load(open(os.path.join(runs[1], "config.json")))
+    json.dump({k: v for k, v in cfg.items() if k != "n_offspring"}, open(os.path.join(runs[1], "config.json"), "w"))
+    with pytest.raises(SystemExit, match=r"is not a complete run folder \(config\.json has no n_offspring\)"):
+        plot.load_run(runs[1])
+    for argv, message in ((["--until-updates", "0"], "--until-updates must be a positive number of gradient updates, got 0"),
+                          (["--until-updates", "5", "--until", "5"], "--until and --until-updates each set the budget: give one")):
+        code, err = exit_lines(plot.main, [runs[0], *argv], capsys)
+        assert code == 2 and err == [f"plot.py: error: {message}"], err
+
+
 def test_plot_leaves_out_a_run_before_its_first_evaluation(first_run, tmp_path, capsys):
     """A run folder whose eval.csv has its header alone: left out with a note, the table made of the
     others; with no other run, one line alone and exit 2. An --out it cannot write (results.md or a PNG): one line."""
@@ -3395,7 +3435,7 @@ def test_plot_mechanisms_reads_what_brp_btt_and_the_rank_weights_did(tmp_path, c
     btt = [0.9, 0.5, 0.2, 0.1, 0.4, 0.7]
     returns = [1, 2, 3, 3, 2, 1]
     steps, shares = [1, 2, 3, 4, 5, 10], [0.01, 0.02, 0.03, 0.04, 0.05, 0.5]
-    bel_cfg = dict(algo="bel", alpha=1.0, brp_max_delta=0.1, recombine="linear", brp_step="authors")
+    bel_cfg = dict(algo="bel", alpha=1.0, brp_max_delta=0.1, recombine="linear", brp_step="authors", n_offspring=3)
 
     def bel_run(rows, header, generations=True, **cfg):
         run = fake_run(tmp_path, 0, [1000, 2000], [1.0, 2.0], **{**bel_cfg, **cfg})
@@ -3441,16 +3481,19 @@ def test_plot_mechanisms_reads_what_brp_btt_and_the_rank_weights_did(tmp_path, c
     assert code == f"plot.py: error: {bad} is not a complete run folder (population.csv line 8: return is 'x'); copy it again from its run"
 
 
-def fake_run(root, seed, steps, returns, wall=600.0, **settings):
+def fake_run(root, seed, steps, returns, wall=600.0, updates=None, **settings):
     """A run folder with only what plot.py reads: config.json and eval.csv (`wall`: the wall time of
-    every row, or a list of one per row)."""
+    every row, or a list of one per row; `updates`: eval.csv's updates, one per row, 0 by default).
+    BEL and TD3-Ensemble runs have 5 learners unless `n_offspring` says otherwise."""
     path = root / f"seed{seed}-{len(os.listdir(root))}"
     path.mkdir()
     config = {"env": "Pendulum-v1", "algo": "td3", "seed": seed, "eval_every": 100, "lr": 3e-4, **settings}
+    if config["algo"] != "td3":
+        config.setdefault("n_offspring", 5)
     (path / "config.json").write_text(json.dumps(config))
     walls = wall if isinstance(wall, list) else [wall] * len(steps)
     lines = ["steps,generation,updates,wall_time,update_time,return_mean,return_std"]
-    lines += [f"{s},0,0,{w},0,{r},0" for s, r, w in zip(steps, returns, walls)]
+    lines += [f"{s},0,{u},{w},0,{r},0" for s, r, w, u in zip(steps, returns, walls, updates or [0] * len(steps))]
     (path / "eval.csv").write_text("\n".join(lines) + "\n")
     return str(path)
 
