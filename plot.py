@@ -196,12 +196,12 @@ def load_run(path, until=None, until_updates=None):
             "steps": steps, "returns": np.array([float(r["return_mean"]) for r in rows]),
             "updates": np.array([int(r["updates"]) * learners(cfg) for r in rows], dtype=np.int64),
             "wall_time": float(rows[-1]["wall_time"]) if rows else float("nan"),
-            "population": population, "generations": generations, "center": None if cut else center_max_w(path),
+            "population": population, "generations": generations, "center": None if cut else center_widths(path),
             "cut": cut}
 
 
-def center_max_w(path):
-    """The largest |w| of the weight matrices in the run's center.pt (None without one or torch)."""
+def center_widths(path):
+    """The largest |w| of each weight matrix in the run's center.pt, in its order (None without one or torch)."""
     center = os.path.join(path, "center.pt")
     try:
         import torch
@@ -211,7 +211,7 @@ def center_max_w(path):
         return None
     try:
         state = torch.load(center, map_location="cpu")
-        return max(v.abs().max().item() for k, v in state.items() if k.endswith("weight"))
+        return [v.abs().max().item() for k, v in state.items() if k.endswith("weight")]
     except Exception as e:
         raise SystemExit(f"plot.py: error: {center} cannot be read ({type(e).__name__}); copy it again from its run")
 
@@ -359,8 +359,18 @@ def mechanisms(run):
     last generation. Lines of text."""
     rows = [r for r in run["population"] if r["brp_target"] != ""]
     name = f"{run['path']} ({run['env']}, {run['algo']}, seed {run['seed']})"
+    if run["generations"]:
+        last = run["generations"][-1]
+        widths = [float(last[k]) for k in sorted((k for k in last if k.startswith("center_max_w")),
+                                                 key=lambda k: int(k[len("center_max_w"):]))]
+        rare = f"; rare units on BRP's states {float(last['center_rare_units']):.1%}" if last.get("center_rare_units") else ""
+        center = f"  center at {last['env_steps']} env steps: largest |w| per layer {' / '.join(f'{w:.3g}' for w in widths)}{rare}"
+    elif run["center"] is not None:
+        center = f"  center.pt: largest |w| per layer {' / '.join(f'{w:.3g}' for w in run['center'])}"
+    else:
+        center = None
     if not rows:
-        return [f"{name}: no BRP or BTT targets in population.csv"]
+        return [f"{name}: no BRP or BTT targets in population.csv", *([center] if center else [])]
 
     def column(key):  # None where the run did not write it (older runs, or no BRP step to measure)
         values = [r.get(key) or "" for r in rows]
@@ -378,7 +388,9 @@ def mechanisms(run):
             ratio, wide = heldout[target > 0] / target[target > 0], target > 0.05
             brp += f"; held-out divergence / target {np.median(ratio):.2f} at the median ({ratio.min():.2f}-{ratio.max():.2f})"
             if wide.any():
-                brp += f", {np.median(heldout[wide] / target[wide]):.2f} over the {np.count_nonzero(wide)} with a target above 0.05"
+                wide_ratio = heldout[wide] / target[wide]
+                brp += (f", {np.median(wide_ratio):.2f} ({wide_ratio.min():.2f}-{wide_ratio.max():.2f}) over the "
+                        f"{np.count_nonzero(wide)} with a target above 0.05")
         if step is not None:
             brp += (f"; largest step {np.median(step):.3g} at the median ({step.max():.3g} at most), share on the least "
                     f"sensitive 1% {np.median(low):.1%} at the median ({low.max():.1%} at most)")
@@ -399,15 +411,7 @@ def mechanisms(run):
         brp_part = f"the BRP target {spearman(target)}, " if target.max() > 0 else ""
         lines.append(f"  returns: rank correlation within a generation with {brp_part}the BTT target {spearman(btt)}; best "
                      f"return at the lowest BTT target in {near} of {len(chosen)} generations, at the highest in {far}")
-    if run["generations"]:
-        last = run["generations"][-1]
-        widths = " / ".join(f"{float(last[k]):.3g}" for k in sorted((k for k in last if k.startswith("center_max_w")),
-                                                                     key=lambda k: int(k[len("center_max_w"):])))
-        rare = f"; rare units on BRP's states {float(last['center_rare_units']):.1%}" if last.get("center_rare_units") else ""
-        lines.append(f"  center at {last['env_steps']} env steps: largest |w| per layer {widths}{rare}")
-    elif run["center"] is not None:
-        lines.append(f"  center.pt: largest |w| {run['center']:.3g}")
-    return lines
+    return lines + ([center] if center else [])
 
 
 def plot_curves(plt, groups, path):
@@ -477,7 +481,7 @@ def plot_center_weights(plt, runs, path):
                 largest = [max(float(v) for k, v in g.items() if k.startswith("center_max_w")) for g in r["generations"]]
                 ax.plot(steps, largest, color=colors[r["algo"]], lw=1, label=name)
             else:
-                ax.scatter([r["steps"][-1]], [r["center"]], color=colors[r["algo"]], marker="x",
+                ax.scatter([r["steps"][-1]], [max(r["center"])], color=colors[r["algo"]], marker="x",
                            label=name and f"{name}: final center.pt")
         ax.set(title=env, xlabel="env steps (all offspring and warm-up)", ylabel="center's largest |w|", yscale="log")
         ax.set_xlim(left=0)

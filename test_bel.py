@@ -3423,7 +3423,8 @@ def test_plot_mechanisms_reads_what_brp_btt_and_the_rank_weights_did(tmp_path, c
     with the BRP target in one generation and falling in the other (Spearman +1, -1: 0 +- 1.00) and
     falling with the BTT target in both (-1 +- 0), so the best return is at the lowest BTT target in 2
     of 2; the center's widths and rare units from the last generations.csv row. eps is brp.brp's. A
-    run without BRP and an older one without the step's columns give what they hold; --mechanisms
+    run without BRP and an older one without the step's columns give what they hold, a TD3 run its
+    center.pt's largest |w| per weight matrix (biases left out); --mechanisms
     beside --compare, and a return that is not a number, are one line."""
     import inspect
     import brp
@@ -3456,12 +3457,18 @@ def test_plot_mechanisms_reads_what_brp_btt_and_the_rank_weights_did(tmp_path, c
     no_brp = bel_run(first + [[1 + i // 3, i % 3, 0.0, 0.0, 0.0, "", "", btt[i], 2 * btt[i], returns[i]] for i in range(6)],
                      header, brp_max_delta=0.0)
     old = bel_run([r[:4] + r[7:9] for r in rows], header[:4] + header[7:9], generations=False, brp_step="literal")
-    plot.main([full, no_brp, old, "--mechanisms"])
+    td3 = fake_run(tmp_path, 0, [1000, 2000], [1.0, 2.0])
+    actor = nn.Sequential(nn.Linear(3, 4), nn.ReLU(), nn.Linear(4, 2))
+    with torch.no_grad():
+        actor[0].weight.fill_(0.5), actor[2].weight.fill_(-0.25), actor[2].bias.fill_(100.0)
+        actor[0].weight[1, 2] = -7.5
+    torch.save(actor.state_dict(), os.path.join(td3, "center.pt"))
+    plot.main([full, no_brp, old, td3, "--mechanisms"])
     lines = capsys.readouterr().out.splitlines()
     assert lines[:5] == [
         f"{full} (Pendulum-v1, bel, seed 0): 2 generations with targets, 6 offspring",
         "  BRP: 5 of 6 within 0.005 of the target (largest miss 0.00600); held-out divergence / target 3.50 at the "
-        "median (1.00-6.00), 4.00 over the 4 with a target above 0.05; largest step 3.5 at the median (10 at most), "
+        "median (1.00-6.00), 4.00 (2.00-6.00) over the 4 with a target above 0.05; largest step 3.5 at the median (10 at most), "
         "share on the least sensitive 1% 3.5% at the median (50.0% at most)",
         f"  BTT: divergence after training against its target, correlation 1.000, mean |trained - target| {sum(btt) / 6:.3f}",
         "  returns: rank correlation within a generation with the BRP target 0.00 ± 1.00, the BTT target -1.00 ± 0.00; "
@@ -3473,7 +3480,9 @@ def test_plot_mechanisms_reads_what_brp_btt_and_the_rank_weights_did(tmp_path, c
         f"{no_brp} (Pendulum-v1, bel (no BRP), seed 0): 2 generations with targets, 6 offspring",
         "  BRP: none (every target 0)", lines[2],
         "  returns: rank correlation within a generation with the BTT target -1.00 ± 0.00; best return at the lowest "
-        "BTT target in 2 of 2 generations, at the highest in 0", lines[4]], lines
+        "BTT target in 2 of 2 generations, at the highest in 0", lines[4],
+        f"{td3} (Pendulum-v1, td3, seed 0): no BRP or BTT targets in population.csv",
+        "  center.pt: largest |w| per layer 7.5 / 0.25"], lines
     code, err = exit_lines(plot.main, [full, "--mechanisms", "--compare", "bel", "td3"], capsys)
     assert code == 2 and err == ["plot.py: error: --mechanisms goes alone, not with --compare"], err
     bad = bel_run([r[:-1] + ["x"] if r[0] == 2 else r for r in rows], header)
@@ -3710,7 +3719,7 @@ def test_plot_draws_the_centers_largest_weight(tmp_path):
         actor[0].weight[1, 2], actor[2].bias[0] = -7.5, 100.0
     torch.save(actor.state_dict(), os.path.join(only_center, "center.pt"))
     runs = [plot.load_run(p) for p in (with_gens, only_center)]
-    assert runs[1]["center"] == 7.5
+    assert runs[1]["center"] == [7.5, actor[2].weight.abs().max().item()]  # per weight matrix, biases left out
     matplotlib = pytest.importorskip("matplotlib")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -3821,6 +3830,48 @@ def test_readme_comparisons_are_what_plot_compare_prints():
     above = re.search(r"above .* at (\d+ of 100) evaluations \(seed means\)", c[0]).group(1)
     every = re.search(r"seed mean above every .* seed at (\d+),", c[2]).group(1)
     assert f"64-64 BEL seeds at {above} evaluations and above all three of them at {every} (" in " ".join(results.split())
+
+
+def test_results_readme_item_e_figures_are_what_their_commands_print():
+    """results/README's item e: the BRP, BTT, rank-weight and center figures of seed 0 are what its
+    plot.py --mechanisms command prints, and BEL's and TD3-Ensemble's returns after 950k updates in all
+    what its --until-updates command prints, each command run as written."""
+    text = open(os.path.join(HERE, "results", "README.md")).read()
+    section = " ".join(text[text.index("### Item e:"):].split("\n### ")[0].split())
+
+    def printed(anchor):
+        command = section[section.index(anchor):].split("`", 2)[1]
+        proc = subprocess.run(["bash", "-c", command], cwd=HERE, capture_output=True, text=True, timeout=120)
+        assert proc.returncode in (0, 1) and command.startswith("python plot.py "), proc.stderr[-2000:]  # 1: no matplotlib
+        return proc.stdout
+
+    out = printed("the 197 generations with BRP; ")
+    runs = {m.group(1): m.group(2) for m in re.finditer(r"__(bel|td3-ensemble|td3)__seed0 \(.*\n((?:  .*\n)+)", out)}
+    bel = runs["bel"]
+    n = re.search(r"BRP: (\d+) of \1 within 0\.005 of the target \(largest miss ([\d.]+)\)", bel)
+    ratio = re.search(r"target ([\d.]+) at the median \(([\d.]+)-([\d.]+)\), ([\d.]+) \(([\d.]+)-([\d.]+)\) over the (\d+)", bel)
+    step = re.search(r"largest step ([\d.]+) at the median \(([\d.]+) at most\), share on the least sensitive 1% "
+                     r"([\d.]+%) at the median \(([\d.]+%) at most\)", bel)
+    btt = re.search(r"correlation ([\d.]+), mean \|trained - target\| ([\d.]+)", bel)
+    ranks = re.search(r"BRP target (-?[\d.]+ ± [\d.]+), the BTT target (-?[\d.]+ ± [\d.]+); best return at the lowest "
+                      r"BTT target in (\d+ of \d+) generations, at the highest in (\d+)", bel)
+    widths = {k: re.search(r"largest \|w\| per layer ([\d.]+ / [\d.]+ / [\d.]+)", v).group(1) for k, v in runs.items()}
+    minus = str.maketrans("-", "−")
+    for figure in (f"every one of the {n.group(1)} BRP offspring within ε = 5e-3 of its target (largest miss {n.group(2)})",
+                   f"held-out divergence {ratio.group(1)}× the target at the median over all {n.group(1)}",
+                   f"({ratio.group(2)}–{ratio.group(3)}×; {ratio.group(4)}×, {ratio.group(5)}–{ratio.group(6)}×, over the "
+                   f"{ratio.group(7)} with a target above 0.05",
+                   f"largest step {step.group(1)} at the median ({step.group(2)} at most)",
+                   f"1% of parameters {step.group(3)} at the median ({step.group(4)} at most)",
+                   f"(correlation {btt.group(1)}, mean |achieved − target| {btt.group(2)})",
+                   f"(rank correlation {ranks.group(1).translate(minus)}, mean ± s.e.), its BTT target does "
+                   f"({ranks.group(2).translate(minus)})",
+                   f"has the best return in {ranks.group(3)} generations, the farthest in {ranks.group(4)}",
+                   f"per layer at 1M: {widths['bel']}, against TD3-Ensemble's {widths['td3-ensemble']}, TD3's {widths['td3']}"):
+        assert figure in section, figure
+    rows = {row.split(" | ")[1]: row.split(" | ")[6].split(" / ")[0] for row in printed("steps: 975k; ").splitlines()[2:]}  # seed 0
+    assert f"BEL is at {float(rows['bel (bf16)']):.0f}" in section
+    assert f"TD3-Ensemble at 200k is at {float(rows['td3-ensemble (bf16)']):.0f}" in section
 
 
 def github_anchors(text):
