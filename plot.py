@@ -4,7 +4,7 @@ weight against env steps (what BRP's step does to it).
 
     python plot.py runs/* [--out results] [--until ENV_STEPS | --until-updates N] [--weights-also OLDER_RUNS...]
     python plot.py runs/* --compare bel td3-ensemble [--thresholds 3000,5000] [--until ENV_STEPS | --until-updates N]
-    python plot.py runs/* --mechanisms [--until ENV_STEPS]
+    python plot.py runs/* --mechanisms [--until ENV_STEPS | --until-updates N]
 
 Runs are grouped by env and algorithm (config.json), a group per network size where one algorithm
 ran at several, and the seeds of a group must share their settings (lambda, lr, ...); curves are
@@ -37,6 +37,7 @@ def finite(text):
 
 
 def finite_or_empty(text):
+    """A number the scripts wrote, or nothing where there was none to write (no BRP step, say)."""
     return text if text == "" else finite(text)
 
 
@@ -347,7 +348,9 @@ EPS = 5e-3  # brp.brp's eps, which bel.py keeps: each BRP offspring's divergence
 
 
 def ranks(x):
-    return np.argsort(np.argsort(x)).astype(float)
+    """Spearman's ranks: each value's position in sorted order, tied values given the mean of theirs."""
+    ordered = np.sort(x)
+    return np.array([np.flatnonzero(ordered == v).mean() for v in x])
 
 
 def mechanisms(run):
@@ -359,18 +362,18 @@ def mechanisms(run):
     last generation. Lines of text."""
     rows = [r for r in run["population"] if r["brp_target"] != ""]
     name = f"{run['path']} ({run['env']}, {run['algo']}, seed {run['seed']})"
+    center = []
     if run["generations"]:
         last = run["generations"][-1]
         widths = [float(last[k]) for k in sorted((k for k in last if k.startswith("center_max_w")),
                                                  key=lambda k: int(k[len("center_max_w"):]))]
-        rare = f"; rare units on BRP's states {float(last['center_rare_units']):.1%}" if last.get("center_rare_units") else ""
-        center = f"  center at {last['env_steps']} env steps: largest |w| per layer {' / '.join(f'{w:.3g}' for w in widths)}{rare}"
+        parts = ([f"largest |w| per layer {' / '.join(f'{w:.3g}' for w in widths)}"] if widths else []) + (
+            [f"rare units on BRP's states {float(last['center_rare_units']):.1%}"] if last.get("center_rare_units") else [])
+        center = [f"  center at {last['env_steps']} env steps: {'; '.join(parts)}"] if parts else []
     elif run["center"] is not None:
-        center = f"  center.pt: largest |w| per layer {' / '.join(f'{w:.3g}' for w in run['center'])}"
-    else:
-        center = None
+        center = [f"  center.pt: largest |w| per layer {' / '.join(f'{w:.3g}' for w in run['center'])}"]
     if not rows:
-        return [f"{name}: no BRP or BTT targets in population.csv", *([center] if center else [])]
+        return [f"{name}: no BRP or BTT targets", *center]
 
     def column(key):  # None where the run did not write it (older runs, or no BRP step to measure)
         values = [r.get(key) or "" for r in rows]
@@ -386,7 +389,9 @@ def mechanisms(run):
         brp = f"  BRP: {np.count_nonzero(miss <= EPS)} of {len(rows)} within {EPS:g} of the target (largest miss {miss.max():.5f})"
         if heldout is not None:
             ratio, wide = heldout[target > 0] / target[target > 0], target > 0.05
-            brp += f"; held-out divergence / target {np.median(ratio):.2f} at the median ({ratio.min():.2f}-{ratio.max():.2f})"
+            some = f" of the {len(ratio)} with a target above 0" if len(ratio) < len(rows) else ""
+            brp += (f"; held-out divergence / target {np.median(ratio):.2f} at the median{some} "
+                    f"({ratio.min():.2f}-{ratio.max():.2f})")
             if wide.any():
                 wide_ratio = heldout[wide] / target[wide]
                 brp += (f", {np.median(wide_ratio):.2f} ({wide_ratio.min():.2f}-{wide_ratio.max():.2f}) over the "
@@ -397,21 +402,28 @@ def mechanisms(run):
         lines.append(brp)
     else:
         lines.append("  BRP: none (every target 0)")
-    lines.append(f"  BTT: divergence after training against its target, correlation {np.corrcoef(btt, trained)[0, 1]:.3f}, "
-                 f"mean |trained - target| {np.abs(trained - btt).mean():.3f}")
-    if returns is not None:
-        chosen = [generation == g for g in sorted(set(generation))]
-
-        def spearman(values):
-            rho = np.array([np.corrcoef(ranks(returns[m]), ranks(values[m]))[0, 1] for m in chosen])
-            return f"{rho.mean():.2f}" + (f" ± {rho.std(ddof=1) / math.sqrt(len(rho)):.2f}" if len(rho) > 1 else "")
+    corr = f"correlation {np.corrcoef(btt, trained)[0, 1]:.3f}, " if np.ptp(btt) > 0 and np.ptp(trained) > 0 else ""
+    lines.append(f"  BTT: divergence after training against its target, {corr}mean |trained - target| "
+                 f"{np.abs(trained - btt).mean():.3f}")
+    chosen = [m for m in (generation == g for g in sorted(set(generation))) if m.sum() > 1]
+    if returns is not None and chosen:
+        def spearman(values):  # undefined in a generation where the returns or the targets are all equal
+            rho = np.array([np.corrcoef(ranks(returns[m]), ranks(values[m]))[0, 1] for m in chosen
+                            if np.ptp(returns[m]) > 0 and np.ptp(values[m]) > 0])
+            if not len(rho):
+                return "undefined (no generation where both vary)"
+            se = f" ± {rho.std(ddof=1) / math.sqrt(len(rho)):.2f}" if len(rho) > 1 else ""
+            some = f" (in {len(rho)} of {len(chosen)} generations; in the others one of them is constant)"
+            return f"{rho.mean():.2f}{se}" + (some if len(rho) < len(chosen) else "")
 
         near = sum(returns[m].argmax() == btt[m].argmin() for m in chosen)
         far = sum(returns[m].argmax() == btt[m].argmax() for m in chosen)
         brp_part = f"the BRP target {spearman(target)}, " if target.max() > 0 else ""
         lines.append(f"  returns: rank correlation within a generation with {brp_part}the BTT target {spearman(btt)}; best "
                      f"return at the lowest BTT target in {near} of {len(chosen)} generations, at the highest in {far}")
-    return lines + ([center] if center else [])
+    elif returns is not None:
+        lines.append("  returns: one offspring per generation, none to rank")
+    return lines + center
 
 
 def plot_curves(plt, groups, path):
@@ -560,7 +572,7 @@ def main(argv=None):
     for run in loaded:
         if not len(run["returns"]):
             print(f"plot.py: {run['path']} has no evaluation yet; left out", file=sys.stderr)
-        elif args.until is not None and run["steps"][-1] < args.until:
+        elif args.until is not None and not run["cut"] and run["steps"][-1] < args.until:
             print(f"plot.py: {run['path']} ends at {run['steps'][-1]} env steps, before --until {args.until}: read at "
                   "its last evaluation", file=sys.stderr)
         elif args.until_updates is not None and not run["cut"] and run["updates"][-1] < args.until_updates:

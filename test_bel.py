@@ -3481,8 +3481,22 @@ def test_plot_mechanisms_reads_what_brp_btt_and_the_rank_weights_did(tmp_path, c
         "  BRP: none (every target 0)", lines[2],
         "  returns: rank correlation within a generation with the BTT target -1.00 ± 0.00; best return at the lowest "
         "BTT target in 2 of 2 generations, at the highest in 0", lines[4],
-        f"{td3} (Pendulum-v1, td3, seed 0): no BRP or BTT targets in population.csv",
+        f"{td3} (Pendulum-v1, td3, seed 0): no BRP or BTT targets",
         "  center.pt: largest |w| per layer 7.5 / 0.25"], lines
+    # A zero target (left out of the held-out ratio), tied returns (mean ranks: x = 0.5, 0.5, 2 against
+    # y = 0, 1, 2, so rho = 1.5 / sqrt(1.5 * 2)) and a generation whose returns are all equal (no rho).
+    zero = bel_run([[1, i, t, t, h, "", "", b, 2 * b, r] for i, (t, h, b, r) in
+                    enumerate([(0.0, 0.0, 0.1, 1), (0.05, 0.1, 0.2, 1), (0.1, 0.3, 0.3, 2)])]
+                   + [[2, i, t, t, 2 * t, "", "", b, 2 * b, 4] for i, (t, b) in enumerate([(0.02, 0.1), (0.04, 0.2), (0.06, 0.3)])],
+                   header, generations=False)
+    plot.main([zero, "--mechanisms"])
+    rho = f"{1.5 / math.sqrt(1.5 * 2):.2f} (in 1 of 2 generations; in the others one of them is constant)"
+    assert capsys.readouterr().out.splitlines()[1:] == [
+        "  BRP: 6 of 6 within 0.005 of the target (largest miss 0.00000); held-out divergence / target 2.00 at the median "
+        "of the 5 with a target above 0 (2.00-3.00), 2.50 (2.00-3.00) over the 2 with a target above 0.05", lines[2].replace(
+            f"{sum(btt) / 6:.3f}", f"{(0.1 + 0.2 + 0.3) / 3:.3f}"),
+        f"  returns: rank correlation within a generation with the BRP target {rho}, the BTT target {rho}; best return at "
+        "the lowest BTT target in 1 of 2 generations, at the highest in 1"]
     code, err = exit_lines(plot.main, [full, "--mechanisms", "--compare", "bel", "td3"], capsys)
     assert code == 2 and err == ["plot.py: error: --mechanisms goes alone, not with --compare"], err
     bad = bel_run([r[:-1] + ["x"] if r[0] == 2 else r for r in rows], header)
@@ -3842,7 +3856,9 @@ def test_results_readme_item_e_figures_are_what_their_commands_print():
     def printed(anchor):
         command = section[section.index(anchor):].split("`", 2)[1]
         proc = subprocess.run(["bash", "-c", command], cwd=HERE, capture_output=True, text=True, timeout=120)
-        assert proc.returncode in (0, 1) and command.startswith("python plot.py "), proc.stderr[-2000:]  # 1: no matplotlib
+        no_matplotlib = proc.returncode == 1 and proc.stderr.splitlines() == [
+            "plot.py: error: matplotlib is not installed, so no PNGs were drawn (results.md was written); pip install matplotlib"]
+        assert (proc.returncode == 0 or no_matplotlib) and command.startswith("python plot.py "), proc.stderr[-2000:]
         return proc.stdout
 
     out = printed("the 197 generations with BRP; ")
@@ -3869,7 +3885,8 @@ def test_results_readme_item_e_figures_are_what_their_commands_print():
                    f"has the best return in {ranks.group(3)} generations, the farthest in {ranks.group(4)}",
                    f"per layer at 1M: {widths['bel']}, against TD3-Ensemble's {widths['td3-ensemble']}, TD3's {widths['td3']}"):
         assert figure in section, figure
-    rows = {row.split(" | ")[1]: row.split(" | ")[6].split(" / ")[0] for row in printed("steps: 975k; ").splitlines()[2:]}  # seed 0
+    table = [row for row in printed("steps: 975k; ").splitlines()[2:] if row.startswith("| ")]
+    rows = {row.split(" | ")[1]: row.split(" | ")[6].split(" / ")[0] for row in table}  # seed 0's
     assert f"BEL is at {float(rows['bel (bf16)']):.0f}" in section
     assert f"TD3-Ensemble at 200k is at {float(rows['td3-ensemble (bf16)']):.0f}" in section
 
@@ -4267,35 +4284,36 @@ def test_sweep_with_a_failed_job_exits_1_naming_it(tmp_path, capsys):
 
 
 class FakeExecutor:
-    """submitit's executor as sweep.py uses it, without processes: each local job finishes on its
-    second poll, leaving a finished run's eval.csv and config.json (steps 600 of 600); submit_array
-    (SLURM) records the jobs it is given."""
+    """submitit's executor as sweep.py uses it, without processes: the k-th local job submitted
+    finishes on its (k + 2)-th poll, so no two finish at once, leaving a finished run's eval.csv and
+    config.json (steps 600 of 600); `before` holds how many were in flight at each submit.
+    submit_array (SLURM) records the jobs it is given."""
 
     def __init__(self):
-        self.in_flight, self.submitted, self.most = [], [], 0
+        self.in_flight, self.submitted, self.before = [], [], []
 
     def submit(self, job):
-        executor, polls = self, []
+        executor, polls, needed = self, [], len(self.submitted) + 2
 
         class Future:
             paths = types.SimpleNamespace(stderr="log")
 
             def done(self):
                 polls.append(1)
-                if len(polls) == 2:
+                if len(polls) == needed:
                     executor.in_flight.remove(job.run_dir)
                     os.makedirs(job.run_dir)
                     with open(os.path.join(job.run_dir, "eval.csv"), "w") as f:
                         f.write("steps\n600\n")
                     json.dump({"total_steps": 600}, open(os.path.join(job.run_dir, "config.json"), "w"))
-                return len(polls) >= 2
+                return len(polls) >= needed
 
             def result(self):
                 return job.run_dir
 
+        self.before.append(len(self.in_flight))
         self.in_flight.append(job.run_dir)
         self.submitted.append(job.run_dir)
-        self.most = max(self.most, len(self.in_flight))
         return Future()
 
     def submit_array(self, jobs):
@@ -4304,8 +4322,9 @@ class FakeExecutor:
 
 
 def test_local_sweep_runs_parallel_jobs_at_a_time_and_says_when_plot_cannot_tabulate(tmp_path, capsys, monkeypatch):
-    """--parallel N with the local executor: five jobs, each submitted once, N of them in flight while
-    enough are left (all five at N = 9), a next one as soon as one finishes. Then plot.py over the
+    """--parallel N with the local executor: five jobs of different lengths, each submitted once, N of
+    them in flight while enough are left (all five at N = 9), a next one as soon as one finishes (not
+    once a batch has). Then plot.py over the
     finished runs: a run folder it cannot read is one line and exit 1; plot.py's own exit without
     matplotlib (results.md written, no PNG) is not an error of the sweep."""
     import plot
@@ -4314,13 +4333,13 @@ def test_local_sweep_runs_parallel_jobs_at_a_time_and_says_when_plot_cannot_tabu
     monkeypatch.setattr(sweep, "time", types.SimpleNamespace(sleep=lambda seconds: None))
     monkeypatch.setattr(plot, "main", lambda argv: tabulated.append(argv))
     names = [f"HalfCheetah-v4__bel__seed{s}" for s in range(5)]
-    for parallel, most in ((1, 1), (2, 2), (9, 5)):
+    for parallel, before in ((1, [0, 0, 0, 0, 0]), (2, [0, 1, 1, 1, 1]), (9, [0, 1, 2, 3, 4])):
         ex = FakeExecutor()
         monkeypatch.setattr(sweep, "executor", lambda args: ex)
         cmd = sweep_cmd(tmp_path / f"parallel{parallel}", algos="bel", seeds="0-4")[2:]
         cmd[cmd.index("--parallel") + 1] = str(parallel)
         sweep.main(cmd)
-        assert [os.path.basename(d) for d in ex.submitted] == names and ex.most == most, (parallel, ex.most)
+        assert [os.path.basename(d) for d in ex.submitted] == names and ex.before == before, (parallel, ex.before)
         printed = capsys.readouterr().out
         assert all(f"  {name}: done" in printed for name in names), printed
         assert [os.path.basename(d) for d in tabulated.pop()[:5]] == names
