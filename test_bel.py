@@ -3193,6 +3193,12 @@ def test_plot_until_reads_a_run_as_it_stood_then(first_run, tmp_path, capsys):
     n = json.load(open(os.path.join(first_run, "config.json")))["n_offspring"]  # a tell logs n offspring, one center
     assert len(run["population"]) == n * len(run["generations"])
     total = json.load(open(os.path.join(first_run, "config.json")))["total_steps"]
+    capsys.readouterr()
+    try:  # between two evaluations: read at the earlier, with no line (the run goes on past it)
+        plot.main([first_run, "--until", str(until), "--out", str(tmp_path / "between")])
+    except SystemExit as e:
+        assert e.code == 1
+    assert "ends at" not in capsys.readouterr().err
     try:
         plot.main([first_run, "--until", str(10 * total), "--out", str(tmp_path / "past")])
     except SystemExit as e:  # no matplotlib: the table is written and printed all the same
