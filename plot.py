@@ -305,9 +305,17 @@ def compare(groups, a, b, thresholds=()):
     evaluations, how often a's seed mean is above every seed of b or below every one, and every seed of a above
     every seed of b or below, and the means over them; and, per seed, the first evaluation at or
     above each threshold. Lines of text."""
-    def above(steps_a, returns_a, steps_b, returns_b):  # at the steps both evaluated
+    def wins(steps_a, returns_a, steps_b, returns_b):  # at the steps both evaluated, in order
         both = np.intersect1d(steps_a, steps_b)
-        return f"{int((returns_a[np.isin(steps_a, both)] > returns_b[np.isin(steps_b, both)]).sum())} of {len(both)}"
+        return returns_a[np.isin(steps_a, both)] > returns_b[np.isin(steps_b, both)]
+
+    def above(*curves):
+        won = wins(*curves)
+        return f"{np.count_nonzero(won)} of {len(won)}"
+
+    def last_above(*curves):  # the evaluations at the end where a has been above throughout
+        won = wins(*curves)
+        return len(won) - (np.flatnonzero(~won)[-1] + 1 if (~won).any() else 0)
 
     def firsts(run):
         at = [next((k for k, v in zip(run["steps"].tolist(), run["returns"]) if v >= th), None) for th in thresholds]
@@ -319,7 +327,8 @@ def compare(groups, a, b, thresholds=()):
             continue
         ra, rb = groups[(env, a)], groups[(env, b)]
         (steps_a, mean_a, _), (steps_b, mean_b, _) = curve(ra), curve(rb)
-        line = f"{env}: {a} above {b} at {above(steps_a, mean_a, steps_b, mean_b)} evaluations (seed means)"
+        line = (f"{env}: {a} above {b} at {above(steps_a, mean_a, steps_b, mean_b)} evaluations (seed means), at each "
+                f"of the last {last_above(steps_a, mean_a, steps_b, mean_b)}")
         seeds = sorted({r["seed"] for r in ra} & {r["seed"] for r in rb})
         pairs = [tuple(next(r for r in runs if r["seed"] == s) for runs in (ra, rb)) for s in seeds]
         if len(seeds) > 1:

@@ -3595,7 +3595,8 @@ def test_plot_rows_per_env_read_on_the_eval_grid(tmp_path):
 
 def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_threshold(tmp_path, capsys):
     """plot.py --compare A B, against counts and formulas written here: the evaluations (at the steps
-    both rows have) where A's seed mean is strictly above B's, the same per seed, Welch's t of the
+    both rows have) where A's seed mean is strictly above B's, how many of the last it is above at
+    each, the same per seed, Welch's t of the
     finals (statistics.variance, ddof 1), and each seed's first evaluation at or above a threshold;
     it writes no file. At the shared evaluations: how often A's seed mean is above every seed of B or
     below every one, and every seed of A above every seed of B or below (all strict), and the means
@@ -3617,8 +3618,10 @@ def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_thresho
     common = set.intersection(*(set(r) for r in (*a.values(), *b.values())))
     above = sum(statistics.mean(a[s][k] for s in a) > statistics.mean(b[s][k] for s in b) for k in common)
     per_seed = [sum(a[s][k] > v for k, v in b[s].items()) for s in (0, 1)]
-    assert lines[0] == (f"Pendulum-v1: td3 above td3-ensemble at {above} of {len(common)} evaluations (seed means); "
-                        f"seed for seed (0-1): {per_seed[0]} of 4 / {per_seed[1]} of 3")
+    won = [statistics.mean(a[s][k] for s in a) > statistics.mean(b[s][k] for s in b) for k in sorted(common)]
+    last = len(list(itertools.takewhile(bool, reversed(won))))
+    assert lines[0] == (f"Pendulum-v1: td3 above td3-ensemble at {above} of {len(common)} evaluations (seed means), "
+                        f"at each of the last {last}; seed for seed (0-1): {per_seed[0]} of 4 / {per_seed[1]} of 3")
     fa, fb = [a[s][400] for s in (0, 1)], [b[s][400] for s in (0, 1)]
     t = (statistics.mean(fa) - statistics.mean(fb)) / math.sqrt(statistics.variance(fa) / 2 + statistics.variance(fb) / 2)
     assert lines[1] == (f"Pendulum-v1: finals {statistics.mean(fa):.1f} ± {statistics.pstdev(fa):.1f} against "
@@ -3647,6 +3650,11 @@ def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_thresho
              sum(min(x) > max(y) for x, y in columns), sum(max(x) < min(y) for x, y in columns)]
     assert tally == [4, 2, 3, 1]  # four different counts: none can stand for another
     means = statistics.mean(statistics.mean(x) for x, _ in columns), statistics.mean(v for _, y in columns for v in y)
+    won = [statistics.mean(x) > statistics.mean(y) for x, y in columns]
+    last = len(list(itertools.takewhile(bool, reversed(won))))
+    assert (sum(won), last) == (4, 2)  # above at 4 of 7, but at each of the last 2 only
+    assert plot.compare(plot.group_runs(spread), "td3", "td3-ensemble")[0].startswith(
+        f"Pendulum-v1: td3 above td3-ensemble at {sum(won)} of 7 evaluations (seed means), at each of the last {last}; ")
     assert plot.compare(plot.group_runs(spread), "td3", "td3-ensemble")[2] == (
         f"Pendulum-v1: at the 7 shared evaluations, td3's seed mean above every td3-ensemble seed at {tally[0]}, below every one at "
         f"{tally[1]}; every td3 seed above every td3-ensemble seed at {tally[2]}, below at {tally[3]}; mean over them "
@@ -3657,7 +3665,7 @@ def test_plot_compare_counts_evaluations_above_welch_t_and_first_to_each_thresho
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert plot.compare(plot.group_runs(apart), "td3", "td3-ensemble") == [
-            "Pendulum-v1: td3 above td3-ensemble at 0 of 0 evaluations (seed means)",
+            "Pendulum-v1: td3 above td3-ensemble at 0 of 0 evaluations (seed means), at each of the last 0",
             "Pendulum-v1: finals 1.0 ± 0.0 against 1.0 ± 0.0"]
     (tmp_path / "level").mkdir()  # finals that do not vary: no t
     level = [plot.load_run(fake_run(tmp_path / "level", seed, [100], [5.0], algo=algo, lr=1e-3))
@@ -3854,8 +3862,10 @@ def test_readme_comparisons_are_what_plot_compare_prints():
 
 def test_results_readme_item_e_figures_are_what_their_commands_print():
     """results/README's item e: the BRP, BTT, rank-weight and center figures of seed 0 are what its
-    plot.py --mechanisms command prints, and BEL's and TD3-Ensemble's returns after 950k updates in all
-    what its --until-updates command prints, each command run as written."""
+    plot.py --mechanisms command prints, BEL against TD3-Ensemble (evaluations above, the last ones
+    above throughout, means, first to each return) what its --compare command prints, and BEL's and
+    TD3-Ensemble's returns after 950k updates in all what its --until-updates command prints, each
+    command run as written."""
     text = open(os.path.join(HERE, "results", "README.md")).read()
     section = " ".join(text[text.index("### Item e:"):].split("\n### ")[0].split())
 
@@ -3891,6 +3901,13 @@ def test_results_readme_item_e_figures_are_what_their_commands_print():
                    f"has the best return in {ranks.group(3)} generations, the farthest in {ranks.group(4)}",
                    f"per layer at 1M: {widths['bel']}, against TD3-Ensemble's {widths['td3-ensemble']}, TD3's {widths['td3']}"):
         assert figure in section, figure
+    above, last = re.search(r"at (\d+ of \d+) evaluations \(seed means\), at each of the last (\d+)",
+                            compared := printed("BEL against TD3-Ensemble, seed 0: BEL ahead** (")).groups()
+    means = re.search(r"mean over them ([\d.]+) against ([\d.]+)", compared).groups()
+    firsts = compared.splitlines()[3].split(": ")[2].split(", ")
+    assert f"BEL is above at {above} evaluations and at each of the last {last}; mean over evaluations " \
+           f"{float(means[0]):.0f} against {float(means[1]):.0f}" in section
+    assert f"First to 5000 / 9000 / 11000: {firsts[0].split(') ')[1]} against {firsts[1].split(') ')[1]}" in section
     table = [row for row in printed("steps: 975k; ").splitlines()[2:] if row.startswith("| ")]
     rows = {row.split(" | ")[1]: row.split(" | ")[6].split(" / ")[0] for row in table}  # seed 0's
     assert f"BEL is at {float(rows['bel (bf16)']):.0f}" in section
