@@ -451,6 +451,7 @@ def plot_curves(plt, groups, path):
         ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+    plt.close(fig)  # a sweep or a test draws many: pyplot keeps every open figure
 
 
 def plot_diversity(plt, runs, path):
@@ -478,6 +479,7 @@ def plot_diversity(plt, runs, path):
     fig.legend(*axes[0].get_legend_handles_labels(), loc="lower center", ncol=2, fontsize=8)
     fig.tight_layout(rect=(0, 0.25 * legend_rows / fig.get_figheight() + 0.02, 1, 1))
     fig.savefig(path, dpi=120)
+    plt.close(fig)  # a sweep or a test draws many: pyplot keeps every open figure
     return True
 
 
@@ -510,6 +512,7 @@ def plot_center_weights(plt, runs, path):
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+    plt.close(fig)  # a sweep or a test draws many: pyplot keeps every open figure
     return True
 
 

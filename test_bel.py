@@ -3706,6 +3706,7 @@ def test_plot_draws_the_curve_and_the_divergences_it_reads(tmp_path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import plot
+    plt.close("all")
     population = [(0, "", "", "", ""), (1, 0.02, 0.019, 0.03, 0.04), (1, 0.08, 0.083, 0.09, 0.07),
                   (2, 0.06, 0.058, 0.01, 0.02)]
     paths = []
@@ -3725,7 +3726,7 @@ def test_plot_draws_the_curve_and_the_divergences_it_reads(tmp_path):
     kept = [row for row in population if row[3] != ""]
     assert brp_ax.collections[0].get_offsets().tolist() == [[a, b] for _, a, b, _, _ in kept]
     assert btt_ax.collections[0].get_offsets().tolist() == [[c, d] for _, _, _, c, d in kept]
-    plt.close("all")
+    assert plt.get_fignums() == []  # each figure closed once saved: a sweep or a test draws many
 
 
 def test_plot_draws_the_centers_largest_weight(tmp_path):
@@ -3751,13 +3752,14 @@ def test_plot_draws_the_centers_largest_weight(tmp_path):
     matplotlib = pytest.importorskip("matplotlib")
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    plt.close("all")
     kept_plt = KeepAxes(plt)
     assert plot.plot_center_weights(kept_plt, runs, str(tmp_path / "center_weights.png"))
     ax, = kept_plt.axes[0]
     x, y = ax.lines[0].get_data()
     assert list(x) == [s for s, *_ in gens] and list(y) == [max(w) for _, *w in gens]
     assert ax.collections[0].get_offsets().tolist() == [[30, 7.5]]
-    plt.close("all")
+    assert plt.get_fignums() == []  # each figure closed once saved: a sweep or a test draws many
 
 
 def test_plot_keeps_bf16_runs_apart_from_fp32_ones(bf16_run, first_run):
