@@ -368,7 +368,7 @@ def mechanisms(run):
     largest entry and its share on the least sensitive 1% of parameters), BTT (eq. 8: divergence after
     training against its target), which offspring the rank weights favour (Spearman's rank correlation of
     return with each target within a generation, mean +- s.e. over generations) and the center at its
-    last generation. Lines of text."""
+    last generation (for TD3 and TD3-Ensemble, center.pt's). Lines of text."""
     rows = [r for r in run["population"] if r["brp_target"] != ""]
     name = f"{run['path']} ({run['env']}, {run['algo']}, seed {run['seed']})"
     center = []
@@ -537,7 +537,7 @@ def main(argv=None):
                    help="with --compare: the first evaluation of each seed at or above each of these returns")
     p.add_argument("--mechanisms", action="store_true",
                    help="print what BRP, BTT and the rank weights did in each BEL run (population.csv, "
-                        "generations.csv) instead of the table; writes no file")
+                        "generations.csv), and each run's center, instead of the table; writes no file")
 
     def usage_error(message):  # one line, as every script here
         print(f"plot.py: error: {message}", file=sys.stderr)
@@ -571,7 +571,8 @@ def main(argv=None):
     for path in args.runs + args.weights_also:
         if not os.path.isdir(path):
             usage_error(f"{path} is not a folder; give run folders written by bel.py or td3_baseline.py")
-    weights_only = [load_run(path, args.until, args.until_updates) for path in args.weights_also]  # all read before any file is written
+    # all read before any file is written
+    weights_only = [load_run(path, args.until, args.until_updates) for path in args.weights_also]
     for run in weights_only:
         if not run["algo"].startswith("bel"):
             usage_error(f"{run['path']} is a {run['algo']} run; --weights-also takes BEL runs, whose centers "
